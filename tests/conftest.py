@@ -1,0 +1,71 @@
+"""Shared test fixtures.
+
+Reference material lives in ``../shared`` next to the repository (or where ``GOALNET_SHARED``
+points). Without it the tests that need it skip with a reason, except under ``CI=true``, where a
+missing fixture is a failure: CI must never pass by skipping the equivalence tests.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tarfile
+
+import pytest
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _shared_root() -> pathlib.Path:
+  return pathlib.Path(os.environ.get('GOALNET_SHARED', REPO_ROOT.parent / 'shared'))
+
+
+def require_shared(relative: str) -> pathlib.Path:
+  """Path of ``relative`` inside the shared folder; skip (or fail under CI) if absent."""
+  path = _shared_root() / relative
+  if not path.exists():
+    message = (f'{path} not found: the reference fixtures live in ../shared '
+               '(set GOALNET_SHARED to point elsewhere)')
+    if os.environ.get('CI', '').lower() == 'true':
+      pytest.fail(message)
+    pytest.skip(message)
+  return path
+
+
+@pytest.fixture(scope='session')
+def official_reference():
+  """The authors' weights and input/output tensors, as a dict of numpy arrays."""
+  import numpy as np
+  path = require_shared('fixtures/official/official_reference.npz')
+  with np.load(path) as data:
+    return {k: data[k] for k in data.files}
+
+
+@pytest.fixture(scope='session')
+def metrics_reference():
+  import numpy as np
+  path = require_shared('fixtures/metrics_reference.npz')
+  with np.load(path) as data:
+    return {k: data[k] for k in data.files}
+
+
+def _unpack(archive: pathlib.Path, dest: pathlib.Path) -> pathlib.Path:
+  with tarfile.open(archive) as tar:
+    tar.extractall(dest, filter='data')
+  entries = [p for p in dest.iterdir()]
+  # The archives hold either the dataset folders directly or one top folder around them.
+  return entries[0] if len(entries) == 1 and entries[0].is_dir() else dest
+
+
+@pytest.fixture(scope='session')
+def jaad_root(tmp_path_factory) -> pathlib.Path:
+  """The real JAAD 2.0 annotations, unpacked once per test session."""
+  archive = require_shared('data/jaad_annotations.tar.xz')
+  return _unpack(archive, tmp_path_factory.mktemp('jaad'))
+
+
+@pytest.fixture(scope='session')
+def pie_root(tmp_path_factory) -> pathlib.Path:
+  """The PIE-layout fixture, unpacked once per test session."""
+  archive = require_shared('data/pie_format_fixture.tar.xz')
+  return _unpack(archive, tmp_path_factory.mktemp('pie'))
