@@ -1,0 +1,92 @@
+"""Defaults shared by every GoalNet configuration (the authors' JAAD recipe, SPEC §5).
+
+Every experiment config starts from ``get_config()`` here, changes what differs and locks the
+result, so that a misspelt ``--config.key=value`` override is an error naming the key.
+
+Keys:
+  seed: PRNG seed of parameter init, data order and augmentation.
+  stage: 'goalnet' trains the heatmap model, 'bbox' the width/height module (SPEC §5).
+  data.name / data.data_dir: TFDS dataset ('jaad', 'pie', 'synthetic') and its data_dir.
+  data.scale: resize factor s; data.image_size: original (height, width) of the frames.
+  data.hflip / data.rotate90: training augmentation; data.num_workers: grain worker processes.
+  data.build_if_missing: build the synthetic dataset when it is absent (demo only).
+  data.eval_split: split used for validation, the learning-rate plateau and best checkpoint.
+  data.max_eval_examples: validate on the first N windows of eval_split (-1: all).
+  model.*: the fields of ``goalnet_jax.models.GoalNet``; model.dtype is 'float32' or 'bfloat16'.
+  init.trunk_weights: ConvNeXt-T weights for scene='features' (converted torchvision file).
+  train.batch_size: global windows per step; train.grad_accum_steps: steps per update.
+  train.learning_rate / warmup_steps / grad_clip_norm (0: off) / loss_scale (x1000 in SPEC §5).
+  train.plateau_*: ReduceLROnPlateau on the validation loss (factor, patience, min lr, rtol).
+  train.num_epochs / num_train_steps (-1: epochs decide): how long to train.
+  train.log_every / checkpoint_every: in steps; train.max_to_keep: periodic checkpoints kept.
+  train.eval_batch_size / async_checkpointing.
+  bbox.*: the bbox stage (Adam lr, batch, epochs, SmoothL1 beta, early-dropout p0 and epochs).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from goalnet_jax import geometry
+
+
+def get_config() -> ml_collections.ConfigDict:
+  """The authors' JAAD settings (scale 0.25, scene features, Adam 1e-4, batch 8)."""
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+  config.stage = 'goalnet'
+
+  config.data = ml_collections.ConfigDict()
+  config.data.name = 'jaad'
+  config.data.data_dir = 'data/tfds'
+  config.data.scale = 0.25
+  config.data.image_size = geometry.JAAD_IMAGE_SIZE
+  config.data.hflip = True
+  config.data.rotate90 = True
+  config.data.num_workers = 0
+  config.data.build_if_missing = False
+  config.data.train_split = 'train'
+  config.data.eval_split = 'val'
+  config.data.max_eval_examples = -1
+
+  config.model = ml_collections.ConfigDict()
+  config.model.scene = 'features'
+  config.model.attention = True
+  config.model.aspp = True
+  config.model.norm = 'layer'
+  config.model.activation = 'relu'
+  config.model.downsample = 'conv'
+  config.model.final_bias_init = 0.0
+  config.model.dtype = 'float32'
+
+  config.init = ml_collections.ConfigDict()
+  config.init.trunk_weights = ''
+
+  config.train = ml_collections.ConfigDict()
+  config.train.batch_size = 1
+  config.train.grad_accum_steps = 8
+  config.train.learning_rate = 1e-4
+  config.train.warmup_steps = 0
+  config.train.grad_clip_norm = 0.0
+  config.train.loss_scale = 1000.0
+  config.train.plateau_factor = 0.2
+  config.train.plateau_patience = 3
+  config.train.plateau_min_lr = 1e-10
+  config.train.plateau_rtol = 1e-4
+  config.train.num_epochs = 50
+  config.train.num_train_steps = -1
+  config.train.log_every = 50
+  config.train.checkpoint_every = 5000
+  config.train.max_to_keep = 2
+  config.train.eval_batch_size = 8
+  config.train.async_checkpointing = True
+
+  config.bbox = ml_collections.ConfigDict()
+  config.bbox.learning_rate = 5e-4
+  config.bbox.batch_size = 128
+  config.bbox.num_epochs = 4000
+  config.bbox.smooth_l1_beta = 1.0
+  config.bbox.dropout_p0 = 0.05
+  config.bbox.dropout_epochs = 500
+  config.bbox.eval_every = 100
+  return config

@@ -1,0 +1,36 @@
+"""JAAD, trajectory only at scale 1/16: a useful model in at most ~2 hours on 2 CPU cores.
+
+Compared with the authors' recipe: no scene (the ConvNeXt trunk dominates CPU cost), real
+batches of 8 instead of accumulation, Adam 1e-3 with warm-up and clipping, final 1x1 biases
+initialised to -16 (SPEC §5: without it the soft-argmax stays swamped by the background for
+thousands of samples), horizontal flips only, and validation on 1,000 windows.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from configs import base
+
+
+def get_config() -> ml_collections.ConfigDict:
+  config = base.get_config()
+  config.data.scale = 1 / 16
+  config.data.rotate90 = False
+  config.data.max_eval_examples = 1000
+  config.model.scene = 'none'
+  config.model.final_bias_init = -16.0
+  config.train.batch_size = 8
+  config.train.grad_accum_steps = 1
+  config.train.learning_rate = 1e-3
+  config.train.warmup_steps = 200
+  config.train.grad_clip_norm = 1.0
+  config.train.num_epochs = 4
+  config.train.plateau_patience = 1
+  config.train.log_every = 20
+  config.train.checkpoint_every = 500
+  config.train.eval_batch_size = 32
+  config.bbox.num_epochs = 1000
+  config.bbox.dropout_epochs = 125
+  config.lock()
+  return config
