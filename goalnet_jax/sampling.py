@@ -1,0 +1,160 @@
+"""Goal sampling from the step-45 goal heatmap (SPEC §6).
+
+Test-time sampling trick (TTST, from Y-net, used by GoalNet):
+
+1. sigmoid of the step-45 goal logits (temperature 1);
+2. pixels below ``rel_threshold`` (0.002) times the map's maximum are zeroed, and
+   ``num_pixel_samples`` (10,000) pixel positions are drawn with replacement in proportion to
+   the remaining values;
+3. k-means with ``num_goals - 1`` (19) clusters on those positions (Euclidean, random initial
+   centres drawn from the samples, stop when the squared sum of the centre shifts is below
+   ``tol`` = 1e-3 or after ``max_iter`` = 1000 iterations, like ``kmeans_pytorch``);
+4. goals = [spatial soft-argmax of the step-45 logits] + the cluster centres.
+
+Without TTST the goals are ``num_goals`` distinct pixels drawn from the sigmoid map without
+replacement (Gumbel top-k).
+
+Goals are (x, y) = (column, row) in heatmap pixels. Everything is a pure function of arrays and
+keys; one call handles a whole batch (vmap over samples, ``lax.while_loop`` for k-means).
+
+Differences from ``kmeans_pytorch``: an empty cluster keeps its previous centre (instead of
+jumping to a random sample every iteration, which can keep the loop from ever converging when
+the map has fewer distinct pixels than clusters), so duplicated goals are possible on very peaked
+maps; they are harmless for best-of-K.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from goalnet_jax import heatmaps
+
+NUM_PIXEL_SAMPLES = 10_000
+REL_THRESHOLD = 0.002
+KMEANS_TOL = 1e-3
+KMEANS_MAX_ITER = 1000
+
+
+def _pixel_xy(flat_index: jax.Array, width: int) -> jax.Array:
+  """(x, y) = (column, row) float32 of flat row-major pixel indices; shape (..., 2)."""
+  return jnp.stack([flat_index % width, flat_index // width], axis=-1).astype(jnp.float32)
+
+
+def sample_pixels(key: jax.Array, probs: jax.Array, num_samples: int,
+                  rel_threshold: float = REL_THRESHOLD) -> jax.Array:
+  """Pixel positions drawn with replacement in proportion to a thresholded map.
+
+  Inverse-CDF sampling: O(num_samples * log(H * W)) instead of the Gumbel-max trick's
+  O(num_samples * H * W), which would not fit in memory at 288x480 for 10,000 samples.
+
+  Args:
+    key: PRNG key.
+    probs: (N, H, W) non-negative values (the sigmoid goal map).
+    num_samples: draws per map.
+    rel_threshold: values below ``rel_threshold * max`` are zeroed first.
+
+  Returns:
+    (N, num_samples, 2) float32 (x, y) heatmap pixels.
+  """
+  n, h, w = probs.shape
+  flat = probs.reshape(n, h * w).astype(jnp.float32)
+  flat = jnp.where(flat >= rel_threshold * flat.max(axis=1, keepdims=True), flat, 0.0)
+  cdf = jnp.cumsum(flat, axis=1)
+  u = jax.random.uniform(key, (n, num_samples)) * cdf[:, -1:]
+  index = jax.vmap(functools.partial(jnp.searchsorted, side='right'))(cdf, u)
+  # u can round up to the total; never return a zero-mass pixel past the last positive one.
+  last_positive = h * w - 1 - jnp.argmax(flat[:, ::-1] > 0, axis=1)
+  index = jnp.minimum(index, last_positive[:, None])
+  return _pixel_xy(index, w)
+
+
+def kmeans(key: jax.Array, points: jax.Array, num_clusters: int, *,
+           max_iter: int = KMEANS_MAX_ITER, tol: float = KMEANS_TOL) -> jax.Array:
+  """Lloyd's k-means of one point set.
+
+  Args:
+    key: PRNG key for the initial centres (``num_clusters`` distinct samples).
+    points: (M, D) points, M >= num_clusters.
+    num_clusters: C.
+    max_iter: iteration budget.
+    tol: stop once (sum over clusters of the centre shift) ** 2 < tol.
+
+  Returns:
+    (C, D) centres. Empty clusters keep their previous centre.
+  """
+  m = points.shape[0]
+  centres = points[jax.random.choice(key, m, (num_clusters,), replace=False)]
+
+  def step(state):
+    iteration, centres, _ = state
+    dist = jnp.sum(jnp.square(points[:, None, :] - centres[None]), axis=-1)  # (M, C)
+    one_hot = jax.nn.one_hot(jnp.argmin(dist, axis=1), num_clusters, dtype=points.dtype)
+    counts = one_hot.sum(axis=0)[:, None]
+    means = (one_hot.T @ points) / jnp.maximum(counts, 1)
+    new = jnp.where(counts > 0, means, centres)
+    shift = jnp.sum(jnp.sqrt(jnp.sum(jnp.square(new - centres), axis=-1)))
+    return iteration + 1, new, shift
+
+  def keep_going(state):
+    iteration, _, shift = state
+    return (iteration < max_iter) & (jnp.square(shift) >= tol)
+
+  init = (jnp.int32(0), centres, jnp.array(jnp.inf, points.dtype))
+  return jax.lax.while_loop(keep_going, step, init)[1]
+
+
+@functools.partial(jax.jit, static_argnames=('num_goals', 'num_pixel_samples', 'max_iter'))
+def ttst_goals(key: jax.Array, goal_logits: jax.Array, num_goals: int = 20, *,
+               num_pixel_samples: int = NUM_PIXEL_SAMPLES,
+               rel_threshold: float = REL_THRESHOLD,
+               max_iter: int = KMEANS_MAX_ITER, tol: float = KMEANS_TOL) -> jax.Array:
+  """Goals by the test-time sampling trick.
+
+  Args:
+    key: PRNG key.
+    goal_logits: (N, H, W) logits of the last future step (45).
+    num_goals: K; goal 0 is the soft-argmax, goals 1..K-1 are k-means centres.
+
+  Returns:
+    (N, K, 2) float32 (x, y) heatmap pixels.
+  """
+  sample_key, init_key = jax.random.split(key)
+  first = heatmaps.soft_argmax(goal_logits[..., None])  # (N, 1, 2)
+  samples = sample_pixels(sample_key, jax.nn.sigmoid(goal_logits), num_pixel_samples,
+                          rel_threshold)
+  init_keys = jax.random.split(init_key, goal_logits.shape[0])
+  cluster = functools.partial(kmeans, num_clusters=num_goals - 1, max_iter=max_iter, tol=tol)
+  centres = jax.vmap(cluster)(init_keys, samples)
+  return jnp.concatenate([first.astype(jnp.float32), centres], axis=1)
+
+
+@functools.partial(jax.jit, static_argnames=('num_goals',))
+def sample_goals(key: jax.Array, goal_logits: jax.Array, num_goals: int = 20) -> jax.Array:
+  """``num_goals`` distinct pixels drawn from the sigmoid map without replacement.
+
+  Gumbel top-k on log(sigmoid(logits)): equivalent to sequential draws without replacement in
+  proportion to the sigmoid values.
+
+  Args:
+    key: PRNG key.
+    goal_logits: (N, H, W) logits of the last future step.
+    num_goals: K <= H * W.
+
+  Returns:
+    (N, K, 2) float32 (x, y) heatmap pixels.
+  """
+  n, h, w = goal_logits.shape
+  log_p = jax.nn.log_sigmoid(goal_logits.reshape(n, h * w).astype(jnp.float32))
+  _, index = jax.lax.top_k(log_p + jax.random.gumbel(key, log_p.shape), num_goals)
+  return _pixel_xy(index, w)
+
+
+def goals(key: jax.Array, goal_logits: jax.Array, num_goals: int, *, ttst: bool = True
+          ) -> jax.Array:
+  """(N, K, 2) goals from (N, H, W) step-45 logits, with or without TTST."""
+  if ttst:
+    return ttst_goals(key, goal_logits, num_goals)
+  return sample_goals(key, goal_logits, num_goals)

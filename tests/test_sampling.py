@@ -1,0 +1,96 @@
+"""Goal sampling: pixel sampling, k-means, TTST and sampling without replacement (SPEC §6)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from goalnet_jax import sampling
+
+H, W = 64, 96
+
+
+def _blob_logits(centres_xy, height=H, width=W, sigma=2.0, floor=-30.0):
+  """(N, H, W) logits: high (~+5) inside Gaussian blobs, ``floor`` far from them."""
+  ys, xs = np.mgrid[0:height, 0:width]
+  out = []
+  for blobs in centres_xy:
+    bump = np.zeros((height, width))
+    for cx, cy in blobs:
+      bump = np.maximum(bump, np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * sigma ** 2)))
+    out.append(floor + (5.0 - floor) * bump)
+  return jnp.asarray(np.stack(out), jnp.float32)
+
+
+def test_sample_pixels_respects_threshold_and_mass():
+  probs = np.zeros((2, 8, 12), np.float32)
+  probs[0, 2, 3], probs[0, 5, 7] = 1.0, 3.0
+  probs[0, 0, 0] = 1e-3  # below 0.002 * max = 6e-3: never drawn
+  probs[1, 7, 11] = 0.5  # last pixel: the edge of the inverse CDF
+  xy = np.asarray(sampling.sample_pixels(jax.random.key(0), jnp.asarray(probs), 4000))
+  assert xy.shape == (2, 4000, 2)
+  first = {tuple(p) for p in xy[0]}
+  assert first == {(3.0, 2.0), (7.0, 5.0)}
+  share = np.mean((xy[0] == [7.0, 5.0]).all(axis=1))
+  assert abs(share - 0.75) < 0.03
+  assert (xy[1] == [11.0, 7.0]).all()
+
+
+def test_kmeans_recovers_separated_clusters():
+  rng = np.random.default_rng(0)
+  truth = np.array([[10.0, 10.0], [80.0, 15.0], [50.0, 50.0]])
+  points = np.concatenate([c + rng.normal(0, 1.0, (300, 2)) for c in truth])
+  # Initial centres are random samples; several seeds must all find the three blobs.
+  keys = jax.random.split(jax.random.key(1), 4)
+  centres = jax.vmap(lambda k: sampling.kmeans(k, jnp.asarray(points, jnp.float32), 3))(keys)
+  for c in np.asarray(centres):
+    # Match each true centre to its nearest estimate.
+    dist = np.linalg.norm(c[None] - truth[:, None], axis=-1)
+    if np.allclose(np.sort(dist.argmin(axis=1)), [0, 1, 2]):
+      assert dist.min(axis=1).max() < 0.5
+      return
+  raise AssertionError('k-means never separated the three clusters')
+
+
+def test_kmeans_empty_cluster_keeps_centre():
+  # Two distinct values, three clusters: one cluster ends empty, nothing becomes NaN.
+  points = jnp.asarray([[0.0, 0.0]] * 5 + [[10.0, 0.0]] * 5)
+  centres = np.asarray(sampling.kmeans(jax.random.key(0), points, 3))
+  assert np.isfinite(centres).all()
+  assert {tuple(c) for c in centres} <= {(0.0, 0.0), (10.0, 0.0)}
+
+
+def test_ttst_goals_shape_mass_and_determinism():
+  blobs = [[(20.0, 15.0), (70.0, 40.0)], [(48.0, 32.0)]]
+  logits = _blob_logits(blobs)
+  key = jax.random.key(3)
+  goals = np.asarray(sampling.ttst_goals(key, logits, 20))
+  assert goals.shape == (2, 20, 2) and goals.dtype == np.float32
+  np.testing.assert_array_equal(goals, np.asarray(sampling.ttst_goals(key, logits, 20)))
+  for n, centres in enumerate(blobs):
+    # Every k-means goal lies in one of the blobs (where the sigmoid mass is).
+    dist = np.linalg.norm(goals[n, 1:, None] - np.asarray(centres)[None], axis=-1)
+    assert dist.min(axis=1).max() < 6.0
+  # Goal 0 is the soft-argmax of the logits.
+  np.testing.assert_allclose(goals[1, 0], [48.0, 32.0], atol=0.5)
+  # Both blobs of the first map receive clusters.
+  nearest = np.linalg.norm(goals[0, 1:, None] - np.asarray(blobs[0])[None], axis=-1).argmin(1)
+  assert set(nearest) == {0, 1}
+  other = np.asarray(sampling.ttst_goals(jax.random.key(4), logits, 20))
+  assert not np.array_equal(goals, other)
+
+
+def test_sample_goals_without_replacement():
+  logits = _blob_logits([[(30.0, 30.0)], [(5.0, 60.0)]], floor=-12.0)
+  key = jax.random.key(0)
+  goals = np.asarray(sampling.sample_goals(key, logits, 50))
+  assert goals.shape == (2, 50, 2)
+  for g in goals:
+    assert len({tuple(p) for p in g}) == 50
+    assert ((g >= 0) & (g < [W, H])).all() and (g == np.round(g)).all()
+  np.testing.assert_array_equal(goals, np.asarray(sampling.sample_goals(key, logits, 50)))
+  # The first draws come from the blob of high sigmoid values (~25 pixels near 1).
+  near = sampling.sample_goals(key, logits, 10)[0]
+  assert np.linalg.norm(np.asarray(near) - [30.0, 30.0], axis=-1).max() < 5.0
+  assert np.asarray(sampling.goals(key, logits, 20, ttst=False)).shape == (2, 20, 2)
