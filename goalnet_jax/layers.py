@@ -1,0 +1,139 @@
+"""Building blocks shared by the GoalNet modules (NHWC).
+
+Normalisation, activation and downsampling are chosen by name so that the ablations of the
+paper's Table 3 are module fields. ``ConvNormAct`` is the one conv → norm → activation block used
+everywhere in the trajectory module.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from goalnet_jax.heatmaps import avg_pool
+
+NORMS = ('none', 'batch', 'group', 'layer')
+ACTIVATIONS = ('relu', 'leaky_relu', 'prelu', 'silu', 'gelu')
+DOWNSAMPLES = ('conv', 'max', 'avg')
+
+# Official init: truncated normal (std 0.02) weights, zero biases.
+kernel_init = nn.initializers.truncated_normal(stddev=0.02)
+bias_init = nn.initializers.zeros
+
+LN2D_EPS = 1e-6  # LayerNorm over the channels of each pixel ("LN2d").
+GROUP_NORM_GROUPS = 32
+
+
+def check_choice(field: str, value: Any, allowed: Sequence[Any]) -> None:
+  """Raise ``ValueError`` naming ``field`` unless ``value`` is one of ``allowed``."""
+  if value not in allowed:
+    raise ValueError(f'{field} must be one of {tuple(allowed)}, got {value!r}')
+
+
+def conv(features: int, kernel_size: int, *, strides: int = 1, dilation: int = 1,
+         groups: int = 1, dtype: Any = jnp.float32, bias_value: float = 0.0,
+         name: str | None = None) -> nn.Conv:
+  """A biased convolution; stride-1 kernels are zero-padded to keep the size ("same")."""
+  pad = dilation * (kernel_size - 1) // 2 if strides == 1 else 0
+  return nn.Conv(features, (kernel_size, kernel_size), strides=strides,
+                 padding=((pad, pad), (pad, pad)), kernel_dilation=dilation,
+                 feature_group_count=groups, dtype=dtype, kernel_init=kernel_init,
+                 bias_init=nn.initializers.constant(bias_value), name=name)
+
+
+def dense(features: int, *, dtype: Any = jnp.float32, name: str | None = None) -> nn.Dense:
+  return nn.Dense(features, dtype=dtype, kernel_init=kernel_init, bias_init=bias_init, name=name)
+
+
+def layer_norm(epsilon: float = LN2D_EPS, *, dtype: Any = jnp.float32,
+               name: str | None = None) -> nn.LayerNorm:
+  """LayerNorm over the last (channel) axis; two-pass variance for float32 accuracy."""
+  return nn.LayerNorm(epsilon=epsilon, use_fast_variance=False, dtype=dtype, name=name)
+
+
+def group_count(channels: int, groups: int = GROUP_NORM_GROUPS) -> int:
+  """``groups`` groups, or the largest divisor of ``groups`` that divides ``channels``.
+
+  The trajectory decoder has odd channel counts (65, 130), where 32 groups do not fit.
+  """
+  return math.gcd(channels, groups)
+
+
+def normalize(kind: str, x: jax.Array, *, train: bool, dtype: Any = jnp.float32,
+              name: str = 'norm') -> jax.Array:
+  """Apply the normalisation ``kind`` (one of ``NORMS``) over the channels of ``x``.
+
+  Must be called inside a compact method: the layer becomes a submodule called ``name``.
+  ``'batch'`` keeps running statistics in the ``batch_stats`` collection (mutable when training).
+  """
+  check_choice('norm', kind, NORMS)
+  if kind == 'none':
+    return x
+  if kind == 'layer':
+    return layer_norm(dtype=dtype, name=name)(x)
+  if kind == 'group':
+    return nn.GroupNorm(num_groups=group_count(x.shape[-1]), epsilon=1e-5,
+                        use_fast_variance=False, dtype=dtype, name=name)(x)
+  return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5,
+                      use_fast_variance=False, dtype=dtype, name=name)(x)
+
+
+def activate(kind: str, x: jax.Array, *, name: str = 'act') -> jax.Array:
+  """Apply the activation ``kind`` (one of ``ACTIVATIONS``); PReLU is a submodule ``name``."""
+  check_choice('activation', kind, ACTIVATIONS)
+  functions: dict[str, Callable[[jax.Array], jax.Array]] = {
+      'relu': nn.relu,
+      'leaky_relu': lambda y: nn.leaky_relu(y, negative_slope=0.1),
+      'silu': nn.silu,
+      'gelu': lambda y: nn.gelu(y, approximate=False),
+  }
+  if kind == 'prelu':
+    # PyTorch's PReLU default: one slope shared by all channels, initialised to 0.25.
+    return nn.PReLU(negative_slope_init=0.25, name=name)(x)
+  return functions[kind](x)
+
+
+def resize_bilinear(x: jax.Array, factor: int) -> jax.Array:
+  """Bilinear upsampling of ``(N, H, W, C)`` by ``factor`` with half-pixel centres.
+
+  Equals PyTorch's ``interpolate(mode='bilinear', align_corners=False)`` for upsampling.
+  """
+  n, h, w, c = x.shape
+  return jax.image.resize(x, (n, h * factor, w * factor, c), method='bilinear')
+
+
+class ConvNormAct(nn.Module):
+  """Convolution → normalisation → activation, ``(N, H, W, C) -> (N, H', W', features)``."""
+  features: int
+  kernel_size: int = 3
+  strides: int = 1
+  dilation: int = 1
+  norm: str = 'layer'
+  activation: str = 'relu'
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
+    x = conv(self.features, self.kernel_size, strides=self.strides, dilation=self.dilation,
+             dtype=self.dtype, name='conv')(x)
+    x = normalize(self.norm, x, train=train, dtype=self.dtype)
+    return activate(self.activation, x)
+
+
+def downsample(kind: str, x: jax.Array, *, norm: str, activation: str, train: bool,
+               dtype: Any = jnp.float32, name: str = 'down') -> jax.Array:
+  """Halve the resolution of ``(N, H, W, C)``, keeping C channels.
+
+  ``'conv'``: a 2×2 stride-2 ``ConvNormAct`` (official); ``'max'``/``'avg'``: a 2×2 pool alone.
+  """
+  check_choice('downsample', kind, DOWNSAMPLES)
+  if kind == 'max':
+    return nn.max_pool(x, (2, 2), strides=(2, 2))
+  if kind == 'avg':
+    return avg_pool(x, 2)
+  return ConvNormAct(x.shape[-1], kernel_size=2, strides=2, norm=norm, activation=activation,
+                     dtype=dtype, name=name)(x, train=train)
