@@ -21,6 +21,14 @@ import tqdm
 from data_prep import builders, common, synthetic
 
 
+def dataset_exists(data_dir: str | pathlib.Path, name: str) -> bool:
+  """Whether complete records of ``name`` (this builder version) are under ``data_dir``."""
+  if name not in builders.BUILDERS:
+    raise common.DatasetError(f'unknown dataset {name!r} (expected one of '
+                              f'{sorted(builders.BUILDERS)})')
+  return builders.BUILDERS[name](data_dir=str(data_dir)).is_prepared()
+
+
 def build(name: str, *, data_dir: str | pathlib.Path, root: str | pathlib.Path | None = None,
           clips: str | pathlib.Path | None = None, scale: float = builders.DEFAULT_SCALE,
           size: int = synthetic.DEFAULT_SIZE, seed: int = 0, overwrite: bool = False,
