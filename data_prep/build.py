@@ -26,7 +26,7 @@ def dataset_exists(data_dir: str | pathlib.Path, name: str) -> bool:
   if name not in builders.BUILDERS:
     raise common.DatasetError(f'unknown dataset {name!r} (expected one of '
                               f'{sorted(builders.BUILDERS)})')
-  return builders.BUILDERS[name](data_dir=str(data_dir)).is_prepared()
+  return builders.is_built(data_dir, name)
 
 
 def build(name: str, *, data_dir: str | pathlib.Path, root: str | pathlib.Path | None = None,
@@ -51,16 +51,18 @@ def build(name: str, *, data_dir: str | pathlib.Path, root: str | pathlib.Path |
     if clips is not None:
       common.require_dir(pathlib.Path(clips), 'clips folder')
     kwargs.update(root=str(root), clips=None if clips is None else str(clips))
+  if builders.is_built(data_dir, name) and not overwrite:
+    raise common.DatasetError(f'{builders.version_dir(data_dir, name)}: records already exist '
+                              '(pass --overwrite to rebuild)')
   builder = builders.BUILDERS[name](**kwargs)
-  if builder.data_path.exists() and not overwrite:
-    raise common.DatasetError(f'{builder.data_path}: records already exist (pass --overwrite '
-                              'to rebuild)')
   with tqdm.tqdm(unit=' windows', desc=f'building {name}', disable=not show_progress) as bar:
     builder.progress = bar.update
     # Parse every split first: annotation errors surface before anything is written.
     bar.total = sum(len(w) for w in builder.split_windows().values())
     bar.refresh()
-    mode = (tfds.download.GenerateMode.FORCE_REDOWNLOAD if overwrite
+    # A version folder without dataset_info.json is debris, not records: replace it too.
+    replace = overwrite or builder.data_path.exists()
+    mode = (tfds.download.GenerateMode.FORCE_REDOWNLOAD if replace
             else tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS)
     builder.download_and_prepare(
         download_config=tfds.download.DownloadConfig(download_mode=mode))

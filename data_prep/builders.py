@@ -218,3 +218,14 @@ class Synthetic(_WindowsBuilder):
 
 
 BUILDERS = {'jaad': Jaad, 'pie': Pie, 'synthetic': Synthetic}
+
+
+def version_dir(data_dir: str | pathlib.Path, name: str) -> pathlib.Path:
+  """Where the records of ``name`` (this builder version) live under ``data_dir``."""
+  return pathlib.Path(data_dir) / name / str(BUILDERS[name].VERSION)
+
+
+def is_built(data_dir: str | pathlib.Path, name: str) -> bool:
+  """Whether complete records are there (TFDS writes ``dataset_info.json`` into a temporary
+  folder and renames it into place only once every split is written)."""
+  return (version_dir(data_dir, name) / 'dataset_info.json').is_file()

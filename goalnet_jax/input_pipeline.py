@@ -61,10 +61,10 @@ def open_split(data_dir: str, name: str, split: str):
   if name not in builders.BUILDERS:
     raise DatasetNotFoundError(f'unknown dataset {name!r} (expected one of '
                                f'{sorted(builders.BUILDERS)})')
-  builder = tfds.builder(name, data_dir=data_dir)
-  if not builder.is_prepared():
+  if not builders.is_built(data_dir, name):
     raise DatasetNotFoundError(f'dataset {name!r} not found in {data_dir!r}: build it with '
                                f'python -m data_prep.build {name} --data-dir {data_dir}')
+  builder = tfds.builder(name, data_dir=data_dir)
   if split not in builder.info.splits:
     raise DatasetNotFoundError(f'dataset {name!r} in {data_dir!r} has no split {split!r} '
                                f'(it has {sorted(builder.info.splits)})')
