@@ -55,11 +55,12 @@ def build(name: str, *, data_dir: str | pathlib.Path, root: str | pathlib.Path |
     raise common.DatasetError(f'{builders.version_dir(data_dir, name)}: records already exist '
                               '(pass --overwrite to rebuild)')
   builder = builders.BUILDERS[name](**kwargs)
-  with tqdm.tqdm(unit=' windows', desc=f'building {name}', disable=not show_progress) as bar:
+  tfds.disable_progress_bar()  # ours counts windows across splits
+  # Parse every split first: annotation errors surface before anything is written.
+  total = sum(len(w) for w in builder.split_windows().values())
+  with tqdm.tqdm(total=total, unit=' windows', desc=f'building {name}',
+                 disable=not show_progress) as bar:
     builder.progress = bar.update
-    # Parse every split first: annotation errors surface before anything is written.
-    bar.total = sum(len(w) for w in builder.split_windows().values())
-    bar.refresh()
     # A version folder without dataset_info.json is debris, not records: replace it too.
     replace = overwrite or builder.data_path.exists()
     mode = (tfds.download.GenerateMode.FORCE_REDOWNLOAD if replace
@@ -82,7 +83,6 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('--seed', type=int, default=0, help='synthetic: random seed')
   parser.add_argument('--overwrite', action='store_true', help='replace existing records')
   args = parser.parse_args(argv)
-  tfds.disable_progress_bar()  # ours counts windows across splits
   try:
     builder = build(args.name, data_dir=args.data_dir, root=args.root, clips=args.clips,
                     scale=args.scale, size=args.size, seed=args.seed, overwrite=args.overwrite)
