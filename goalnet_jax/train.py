@@ -1,0 +1,602 @@
+"""Training and validation of GoalNet (SPEC §5), data parallel over all devices and processes.
+
+``python -m goalnet_jax.train`` with no arguments builds the synthetic dataset if needed,
+trains the demo configuration (``configs/demo.py``) and its bbox module, and prints where the
+checkpoints and metrics are. ``train_and_evaluate(config, workdir)`` is the library entry.
+
+Per step (one jitted pure function): heatmaps rendered on device from the batch's centres
+(15 observed distance maps, the teacher-forced goal's distance map, 45 Gaussian targets),
+loss = (BCE(goal) + BCE(trajectory)) * ``train.loss_scale``, Adam (optionally clipped,
+warmed up, accumulated over ``train.grad_accum_steps`` with optax.MultiSteps), multiplied by
+the scale of a ReduceLROnPlateau (optax.contrib.reduce_on_plateau) that is stepped once per
+epoch with the validation loss. The ConvNeXt trunk is frozen: it gets ``set_to_zero`` updates
+and no optimizer state.
+
+Resuming: the periodic checkpoint stores the whole training state (parameters, optimizer and
+plateau state, step and PRNG key) and the epoch and position in it; the epoch's batch order is
+a function of the seed and the epoch, so a resumed run sees exactly the batches the
+uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+from typing import Any, Callable, Iterable, Iterator
+
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from goalnet_jax import baselines
+from goalnet_jax import checkpoints
+from goalnet_jax import geometry
+from goalnet_jax import heatmaps
+from goalnet_jax import losses
+from goalnet_jax import metrics as metrics_lib
+from goalnet_jax import parallel
+
+NUM_OBSERVED = 15
+NUM_FUTURE = 45
+FROZEN = 'frozen'
+TRAINABLE = 'trainable'
+FROZEN_MODULES = ('trunk',)
+
+
+class TrainingError(Exception):
+  """A run that cannot go on (non-finite loss, bad configuration); the message says why."""
+
+
+@flax.struct.dataclass
+class TrainState:
+  """Everything that changes during training; a pytree, replicated over the mesh.
+
+  Attributes:
+    step: number of train steps (mini-batches) done.
+    params: model parameters.
+    model_state: the model's other variable collections (e.g. batch_stats), {} if none.
+    opt_state: optimizer state (no entries for the frozen trunk).
+    plateau_state: optax.contrib.reduce_on_plateau state; its ``scale`` multiplies updates.
+    rng: PRNG key (raw uint32) for dropout-like randomness in the model.
+  """
+  step: jax.Array
+  params: Any
+  model_state: Any
+  opt_state: Any
+  plateau_state: Any
+  rng: jax.Array
+
+
+# ----------------------------------------------------------------------------------- geometry
+
+
+def canvas_size(config: ml_collections.ConfigDict) -> tuple[int, int]:
+  """Heatmap canvas (H, W) of the configured dataset and scale."""
+  height, width = config.data.image_size
+  return geometry.padded_size(height, width, config.data.scale)
+
+
+def render_inputs(centers: jax.Array, height: int, width: int, side: int
+                  ) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """Observed maps, teacher-forced goal map and Gaussian targets of a batch.
+
+  Args:
+    centers: (N, 60, 2) centres in heatmap pixels (15 observed, 45 future).
+    height, width: canvas size.
+    side: template side ``geometry.template_side(scale)``.
+
+  Returns:
+    obs_maps (N, H, W, 15), goal_map (N, H, W, 1) (distance map of the step-45 centre) and
+    targets (N, H, W, 45).
+  """
+  obs_maps = heatmaps.distance_maps(centers[:, :NUM_OBSERVED], height, width, side)
+  goal_map = heatmaps.distance_maps(centers[:, -1:], height, width, side)
+  targets = heatmaps.gaussian_maps(centers[:, NUM_OBSERVED:], height, width)
+  return obs_maps, goal_map, targets
+
+
+def scene_input(batch: dict[str, jax.Array], with_scene: bool) -> jax.Array | None:
+  """(N, H, W, 3) float32 RGB in [0, 1] from the uint8 canvas, or None without scene."""
+  return batch['scene'].astype(jnp.float32) / 255.0 if with_scene else None
+
+
+def center_metrics_per_sample(pred_centers: jax.Array, gt_centers: jax.Array
+                              ) -> dict[str, jax.Array]:
+  """C_MSE and CF_MSE (SPEC §7) of one prediction per sample.
+
+  Args:
+    pred_centers, gt_centers: (N, 45, 2) in original pixels.
+
+  Returns:
+    {'cmse': (N,), 'cfmse': (N,)}.
+  """
+  # A zero-size box at each centre has that centre, so the box metrics score the centres.
+  as_boxes = lambda c: jnp.concatenate([c, c], axis=-1)
+  per_sample = metrics_lib.trajectory_metrics_per_sample(as_boxes(pred_centers)[:, None],
+                                                         as_boxes(gt_centers))
+  return {'cmse': per_sample['cmse'], 'cfmse': per_sample['cfmse']}
+
+
+# ---------------------------------------------------------------------------------- optimizer
+
+
+def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
+  """Linear warm-up over ``train.warmup_steps`` optimizer updates, then constant."""
+  lr = config.train.learning_rate
+  if config.train.warmup_steps <= 0:
+    return optax.constant_schedule(lr)
+  return optax.linear_schedule(lr / config.train.warmup_steps, lr, config.train.warmup_steps)
+
+
+def param_labels(params: Any) -> Any:
+  """``FROZEN`` for the parameters of ``FROZEN_MODULES``, ``TRAINABLE`` for the rest."""
+  return {name: jax.tree.map(lambda _: FROZEN if name in FROZEN_MODULES else TRAINABLE, sub)
+          for name, sub in params.items()}
+
+
+def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransformation:
+  """Adam (clipped, warmed up, accumulated) on the trainable parameters, zero on the trunk."""
+  chain = []
+  if config.train.grad_clip_norm > 0:
+    chain.append(optax.clip_by_global_norm(config.train.grad_clip_norm))
+  chain.append(optax.adam(learning_rate_schedule(config)))
+  inner = optax.chain(*chain)
+  if config.train.grad_accum_steps > 1:
+    inner = optax.MultiSteps(inner, every_k_schedule=config.train.grad_accum_steps)
+  return optax.multi_transform({TRAINABLE: inner, FROZEN: optax.set_to_zero()}, param_labels)
+
+
+def make_plateau(config: ml_collections.ConfigDict) -> optax.GradientTransformationExtraArgs:
+  """ReduceLROnPlateau as PyTorch's (mode min, relative threshold), stepped once per epoch."""
+  return optax.contrib.reduce_on_plateau(
+      factor=config.train.plateau_factor, patience=config.train.plateau_patience,
+      rtol=config.train.plateau_rtol, atol=0.0,
+      min_scale=config.train.plateau_min_lr / config.train.learning_rate)
+
+
+def step_plateau(config: ml_collections.ConfigDict, state: TrainState, val_loss: float
+                 ) -> TrainState:
+  """Feeds one validation loss to the plateau schedule."""
+  plateau = make_plateau(config)
+  _, plateau_state = plateau.update(updates={}, state=state.plateau_state,
+                                    value=jnp.asarray(val_loss, jnp.float32))
+  return state.replace(plateau_state=plateau_state)
+
+
+def current_learning_rate(config: ml_collections.ConfigDict, state: TrainState) -> float:
+  """Learning rate of the next update: warm-up schedule times the plateau scale."""
+  updates = int(state.step) // max(config.train.grad_accum_steps, 1)
+  return float(learning_rate_schedule(config)(updates) * state.plateau_state.scale)
+
+
+# ------------------------------------------------------------------------------------- state
+
+
+def load_trunk_weights(config: ml_collections.ConfigDict, params: Any) -> Any:
+  """Replaces the trunk's initial parameters by the converted ImageNet weights."""
+  if config.model.scene != 'features' or not config.init.trunk_weights:
+    return params
+  from goalnet_jax import convert
+  trunk = convert.load_trunk(config.init.trunk_weights)
+  return {**params, 'trunk': trunk}
+
+
+def create_train_state(config: ml_collections.ConfigDict, model, mesh) -> TrainState:
+  """Initial state from ``config.seed``, replicated over ``mesh``."""
+  height, width = canvas_size(config)
+  with_scene = config.model.scene != 'none'
+  tx = make_optimizer(config)
+  plateau = make_plateau(config)
+
+  def init(rng):
+    init_rng, state_rng = jax.random.split(rng)
+    obs = jnp.zeros((1, height, width, NUM_OBSERVED), jnp.float32)
+    goal = jnp.zeros((1, height, width, 1), jnp.float32)
+    scene = jnp.zeros((1, height, width, 3), jnp.float32) if with_scene else None
+    variables = model.init(init_rng, obs, goal, scene)
+    params = variables['params']
+    model_state = {k: v for k, v in variables.items() if k != 'params'}
+    return params, model_state, state_rng
+
+  params, model_state, rng = jax.jit(init, out_shardings=parallel.replicated(mesh))(
+      jax.random.PRNGKey(config.seed))
+  params = parallel.replicate(load_trunk_weights(config, params), mesh)
+  opt_state, plateau_state = jax.jit(
+      lambda p: (tx.init(p), plateau.init(p)), out_shardings=parallel.replicated(mesh))(params)
+  return TrainState(step=parallel.replicate(jnp.zeros((), jnp.int32), mesh), params=params,
+                    model_state=model_state, opt_state=opt_state, plateau_state=plateau_state,
+                    rng=rng)
+
+
+# --------------------------------------------------------------------------------- the steps
+
+
+def _frozen(params: Any) -> Any:
+  """Stops gradients into the frozen modules (so XLA does not compute them at all)."""
+  return {k: jax.lax.stop_gradient(v) if k in FROZEN_MODULES else v for k, v in params.items()}
+
+
+def train_step(state: TrainState, batch: dict[str, jax.Array], *, model,
+               config: ml_collections.ConfigDict) -> tuple[TrainState, dict[str, jax.Array]]:
+  """One optimizer step on a global batch; pure (jit it with ``make_train_step``).
+
+  Args:
+    state: the training state.
+    batch: ``centers`` (B, 60, 2) heatmap pixels, ``mask`` (B,), ``scene`` (B, H, W, 3) uint8
+      when the model uses the scene.
+
+  Returns:
+    The new state and {'loss': scalar, 'grad_norm': scalar}.
+  """
+  height, width = canvas_size(config)
+  side = geometry.template_side(config.data.scale)
+  obs_maps, goal_map, targets = render_inputs(batch['centers'], height, width, side)
+  scene = scene_input(batch, config.model.scene != 'none')
+  rng, dropout_rng = jax.random.split(state.rng)
+
+  def loss_fn(params):
+    variables = {'params': _frozen(params), **state.model_state}
+    (goal_logits, traj_logits), new_model_state = model.apply(
+        variables, obs_maps, goal_map, scene, train=True, rngs={'dropout': dropout_rng},
+        mutable=list(state.model_state))
+    per_sample = losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
+                                                loss_scale=config.train.loss_scale)
+    return losses.masked_mean(per_sample, batch['mask']), new_model_state
+
+  (loss, new_model_state), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+  tx = make_optimizer(config)
+  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  updates = jax.tree.map(lambda u: u * state.plateau_state.scale.astype(u.dtype), updates)
+  params = optax.apply_updates(state.params, updates)
+  new_state = state.replace(step=state.step + 1, params=params,
+                            model_state=flax.core.unfreeze(new_model_state),
+                            opt_state=opt_state, rng=rng)
+  return new_state, {'loss': loss, 'grad_norm': optax.global_norm(grads)}
+
+
+def _deterministic_decode(module, obs_maps, goal_map, scene, *, height: int, width: int,
+                          side: int):
+  """Goal logits, teacher-forced trajectory logits and the soft-argmax trajectory.
+
+  The deterministic prediction: soft-argmax of goal step 45 -> its distance map -> trajectory
+  decoder -> soft-argmax of each step (heatmap pixels, (N, 45, 2)).
+  """
+  features = module.encode(module.encoder_input(obs_maps, scene))
+  goal_logits = module.decode_goal(features)
+  traj_logits = module.decode_traj(features, goal_map)
+  goal_xy = heatmaps.soft_argmax(goal_logits[..., -1:])
+  pred_logits = module.decode_traj(
+      features, heatmaps.distance_maps(goal_xy, height, width, side))
+  return goal_logits, traj_logits, heatmaps.soft_argmax(pred_logits)
+
+
+def eval_step(state: TrainState, batch: dict[str, jax.Array], *, model,
+              config: ml_collections.ConfigDict) -> dict[str, jax.Array]:
+  """Sums over the valid samples of a batch: loss, C_MSE, CF_MSE and the sample count.
+
+  Args:
+    batch: ``centers`` (B, 60, 2), ``boxes`` (B, 60, 4) original pixels, ``mask`` (B,)
+      (False for padding and beyond ``data.max_eval_examples``), ``scene`` if used.
+  """
+  height, width = canvas_size(config)
+  side = geometry.template_side(config.data.scale)
+  obs_maps, goal_map, targets = render_inputs(batch['centers'], height, width, side)
+  scene = scene_input(batch, config.model.scene != 'none')
+  variables = {'params': state.params, **state.model_state}
+  goal_logits, traj_logits, pred = model.apply(
+      variables, obs_maps, goal_map, scene,
+      method=functools.partial(_deterministic_decode, height=height, width=width, side=side))
+  per_sample = {'loss': losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
+                                                       loss_scale=config.train.loss_scale)}
+  gt_centers = metrics_lib.box_centers(batch['boxes'][:, NUM_OBSERVED:])
+  per_sample.update(center_metrics_per_sample(pred / config.data.scale, gt_centers))
+  baseline_boxes = baselines.constant_velocity(batch['boxes'][:, :NUM_OBSERVED])
+  baseline = center_metrics_per_sample(metrics_lib.box_centers(baseline_boxes), gt_centers)
+  per_sample.update({f'cv_{k}': v for k, v in baseline.items()})
+  sums = metrics_lib.masked_sums(per_sample, batch['mask'])
+  sums['count'] = jnp.sum(batch['mask'].astype(jnp.float32))
+  return sums
+
+
+def make_train_step(model, config: ml_collections.ConfigDict, mesh
+                    ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
+  """``train_step`` jitted with a replicated state and a data-sharded batch."""
+  replicated = parallel.replicated(mesh)
+  return jax.jit(functools.partial(train_step, model=model, config=config),
+                 in_shardings=(replicated, parallel.batch_sharded(mesh)),
+                 out_shardings=(replicated, replicated), donate_argnums=0)
+
+
+def make_eval_step(model, config: ml_collections.ConfigDict, mesh
+                   ) -> Callable[[TrainState, dict], dict]:
+  replicated = parallel.replicated(mesh)
+  return jax.jit(functools.partial(eval_step, model=model, config=config),
+                 in_shardings=(replicated, parallel.batch_sharded(mesh)),
+                 out_shardings=replicated)
+
+
+# -------------------------------------------------------------------------------------- data
+
+
+def ensure_dataset(config: ml_collections.ConfigDict) -> None:
+  """Builds the synthetic dataset when it is missing and ``data.build_if_missing`` is set."""
+  from data_prep import build
+  if build.dataset_exists(config.data.data_dir, config.data.name):
+    return
+  if not config.data.build_if_missing:
+    raise TrainingError(f'dataset {config.data.name!r} not found in {config.data.data_dir!r}: '
+                        'build it first (python -m data_prep.build)')
+  if jax.process_index() == 0:
+    build.build(config.data.name, data_dir=config.data.data_dir, scale=config.data.scale)
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+    multihost_utils.sync_global_devices('dataset built')
+
+
+def train_batches(config: ml_collections.ConfigDict, epoch: int) -> Iterable[dict]:
+  """One epoch of this process's training batches; the order depends on (seed, epoch) only."""
+  from goalnet_jax import input_pipeline
+  return input_pipeline.create_dataset(
+      config.data.data_dir, config.data.name, config.data.train_split,
+      batch_size=parallel.local_batch_size(config.train.batch_size), scale=config.data.scale,
+      train=True, seed=config.seed * 100003 + epoch, num_workers=config.data.num_workers,
+      hflip=config.data.hflip, rotate90=config.data.rotate90,
+      with_scene=config.model.scene != 'none', num_epochs=1,
+      shard_index=jax.process_index(), shard_count=jax.process_count())
+
+
+def eval_batches(config: ml_collections.ConfigDict) -> Iterator[dict]:
+  """This process's validation batches, masked beyond ``data.max_eval_examples``."""
+  from goalnet_jax import input_pipeline
+  dataset = input_pipeline.create_dataset(
+      config.data.data_dir, config.data.name, config.data.eval_split,
+      batch_size=parallel.local_batch_size(config.train.eval_batch_size),
+      scale=config.data.scale, train=False, num_workers=config.data.num_workers,
+      hflip=False, rotate90=False, with_scene=config.model.scene != 'none',
+      shard_index=jax.process_index(), shard_count=jax.process_count())
+  limit = config.data.max_eval_examples
+  for batch in dataset:
+    if limit >= 0:
+      batch = {**batch, 'mask': batch['mask'] & (batch['index'] < limit)}
+      if jax.process_count() == 1 and not batch['mask'].any():
+        return
+    yield batch
+
+
+def batch_keys(config: ml_collections.ConfigDict, train: bool) -> tuple[str, ...]:
+  keys = ('centers', 'mask') if train else ('centers', 'boxes', 'mask')
+  return keys + (('scene',) if config.model.scene != 'none' else ())
+
+
+def evaluate(state: TrainState, eval_fn, config: ml_collections.ConfigDict, mesh
+             ) -> dict[str, float]:
+  """Validation loss, C_MSE, CF_MSE (and the constant-velocity baseline's) over eval_split."""
+  totals = None
+  for batch in tqdm(eval_batches(config), desc='validate', leave=False,
+                    disable=jax.process_index() != 0):
+    sums = eval_fn(state, parallel.global_batch(batch, mesh, batch_keys(config, train=False)))
+    totals = sums if totals is None else jax.tree.map(jnp.add, totals, sums)
+  if totals is None:
+    raise TrainingError(f'split {config.data.eval_split!r} of {config.data.name!r} is empty')
+  totals = jax.device_get(totals)
+  count = float(totals.pop('count'))
+  return {('val_loss' if k == 'loss' else k): float(v) / count for k, v in totals.items()}
+
+
+# ----------------------------------------------------------------------------------- logging
+
+
+class MetricsWriter:
+  """Appends JSON lines to workdir/metrics.jsonl (process 0) and TensorBoard when available."""
+
+  def __init__(self, workdir: pathlib.Path):
+    self._active = jax.process_index() == 0
+    self._path = workdir / checkpoints.METRICS_FILE
+    self._tensorboard = None
+    if self._active:
+      try:
+        from tensorboardX import SummaryWriter
+      except ImportError:
+        SummaryWriter = None
+      if SummaryWriter is not None:
+        self._tensorboard = SummaryWriter(str(workdir / 'tensorboard'))
+
+  def write(self, step: int, values: dict[str, Any]) -> None:
+    if not self._active:
+      return
+    with self._path.open('a') as f:
+      f.write(json.dumps({'step': step, **values}) + '\n')
+    if self._tensorboard is not None:
+      for key, value in values.items():
+        if isinstance(value, (int, float)) and key != 'epoch':
+          self._tensorboard.add_scalar(key, value, step)
+      self._tensorboard.flush()
+
+
+def _check_finite(value: float, step: int, workdir: pathlib.Path) -> None:
+  if not math.isfinite(value):
+    raise TrainingError(
+        f'non-finite training loss ({value}) at step {step}; stopped without saving. The last '
+        f'good checkpoint is in {workdir / checkpoints.PERIODIC_DIR} (lower '
+        'train.learning_rate or set train.grad_clip_norm)')
+
+
+# -------------------------------------------------------------------------------------- loop
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike
+                       ) -> dict[str, float]:
+  """Trains GoalNet per ``config`` in ``workdir`` (resuming from its latest checkpoint).
+
+  Returns:
+    The validation metrics of the last epoch (val_loss, cmse, cfmse, cv_cmse, cv_cfmse).
+  """
+  workdir = pathlib.Path(workdir)
+  if jax.process_index() == 0:
+    checkpoints.save_config(config, workdir)
+  ensure_dataset(config)
+  mesh = parallel.make_mesh()
+  model = checkpoints.model_from_config(config)
+  state = create_train_state(config, model, mesh)
+  train_fn = make_train_step(model, config, mesh)
+  eval_fn = make_eval_step(model, config, mesh)
+  async_save = config.train.async_checkpointing
+  periodic = checkpoints.manager(workdir / checkpoints.PERIODIC_DIR,
+                                 max_to_keep=config.train.max_to_keep, async_save=async_save)
+  best = checkpoints.manager(workdir / checkpoints.BEST_DIR, max_to_keep=1, best_metric='cmse',
+                             async_save=async_save)
+  writer = MetricsWriter(workdir)
+
+  epoch, position, last_metrics = 0, 0, {}
+  if periodic.latest_step() is not None:
+    state, meta = checkpoints.restore(periodic, periodic.latest_step(), 'state', state)
+    epoch, position, last_metrics = meta['epoch'], meta['position'], meta['metrics']
+  step = int(state.step)
+  last_saved = step
+  total_steps = config.train.num_train_steps
+  out_of_steps = lambda: total_steps >= 0 and step >= total_steps
+
+  def save_periodic() -> None:
+    checkpoints.save(periodic, step, 'state', state,
+                     {'epoch': epoch, 'position': position, 'metrics': last_metrics})
+
+  try:
+    while epoch < config.train.num_epochs and not out_of_steps():
+      batches = itertools.islice(iter(train_batches(config, epoch)), position, None)
+      bar = tqdm(batches, desc=f'epoch {epoch + 1}/{config.train.num_epochs}',
+                 initial=position, disable=jax.process_index() != 0, dynamic_ncols=True)
+      loss_sum, loss_count, tick = 0.0, 0, time.perf_counter()
+      for batch in bar:
+        # Saving before a step (not after) never writes a step twice when the epoch ends here.
+        if step % config.train.checkpoint_every == 0 and step > last_saved:
+          if loss_count:
+            _check_finite(float(loss_sum) / loss_count, step, workdir)
+          save_periodic()
+          last_saved = step
+        state, step_metrics = train_fn(
+            state, parallel.global_batch(batch, mesh, batch_keys(config, train=True)))
+        step += 1
+        position += 1
+        # Summed on device: a NaN in any step since the last log shows in the sum.
+        loss_sum = loss_sum + step_metrics['loss']
+        loss_count += 1
+        if step % config.train.log_every == 0 or out_of_steps():
+          mean_loss = float(loss_sum) / loss_count
+          _check_finite(mean_loss, step, workdir)
+          rate = loss_count * config.train.batch_size / (time.perf_counter() - tick)
+          bar.set_postfix(loss=f'{mean_loss:.3f}', samples_per_s=f'{rate:.1f}')
+          writer.write(step, {'epoch': epoch, 'train_loss': mean_loss,
+                              'lr': current_learning_rate(config, state),
+                              'grad_norm': float(step_metrics['grad_norm']),
+                              'samples_per_s': rate})
+          loss_sum, loss_count, tick = 0.0, 0, time.perf_counter()
+        if out_of_steps():
+          break
+      bar.close()
+      if loss_count:
+        _check_finite(float(loss_sum) / loss_count, step, workdir)
+      if position == 0:
+        raise TrainingError(f'split {config.data.train_split!r} of {config.data.name!r} has '
+                            f'fewer windows than one batch ({config.train.batch_size})')
+      last_metrics = evaluate(state, eval_fn, config, mesh)
+      state = step_plateau(config, state, last_metrics['val_loss'])
+      last_metrics['lr'] = current_learning_rate(config, state)
+      writer.write(step, {'epoch': epoch, **last_metrics})
+      if jax.process_index() == 0:
+        tqdm.write(f'epoch {epoch + 1}: ' + ', '.join(
+            f'{k} {v:.4g}' for k, v in last_metrics.items()))
+      if not out_of_steps():
+        epoch, position = epoch + 1, 0
+      if step not in best.all_steps():
+        checkpoints.save(best, step, 'variables', model_variables(state),
+                         {'epoch': epoch, 'metrics': last_metrics},
+                         metrics={'cmse': last_metrics['cmse']})
+      save_periodic()
+      last_saved = step
+  finally:
+    for mngr in (periodic, best):
+      mngr.wait_until_finished()
+      mngr.close()
+  return last_metrics
+
+
+def model_variables(state: TrainState) -> dict[str, Any]:
+  """The variables ``model.apply`` takes: params and the other collections."""
+  return {'params': state.params, **state.model_state}
+
+
+# ------------------------------------------------------------------------------------- CLI
+
+
+def run(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[str, float]:
+  """Trains the stage(s) of ``config.stage`` ('all': GoalNet then the bbox module)."""
+  from goalnet_jax import train_bbox
+  if config.stage not in STAGES:
+    raise TrainingError(f'config.stage: {config.stage!r} is not one of {STAGES}')
+  results = {}
+  if config.stage in ('all', 'goalnet'):
+    results.update(train_and_evaluate(config, workdir))
+  if config.stage in ('all', 'bbox'):
+    results.update(train_bbox.train_and_evaluate(config, workdir))
+  return results
+
+
+STAGES = ('all', 'goalnet', 'bbox')
+DEFAULT_CONFIG = str(pathlib.Path(__file__).resolve().parents[1] / 'configs' / 'demo.py')
+
+
+def main(argv: list[str]) -> int:
+  from absl import flags
+  from absl import logging
+  from data_prep import common as data_common
+  del argv
+  # Orbax logs every save at INFO; progress is in the bars and metrics.jsonl.
+  logging.set_verbosity(logging.WARNING)
+  flags_ = flags.FLAGS
+  parallel.initialize_distributed(flags_.coordinator_address, flags_.num_processes,
+                                  flags_.process_id)
+  config = flags_.config
+  workdir = pathlib.Path(flags_.workdir or f'workdir/{config.data.name}')
+  start = time.perf_counter()
+  try:
+    results = run(config, workdir)
+  except (TrainingError, checkpoints.CheckpointError, data_common.DatasetError,
+          FileNotFoundError, ValueError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  if jax.process_index() == 0:
+    print(f'done in {time.perf_counter() - start:.0f} s; workdir {workdir.absolute()}')
+    for key, value in results.items():
+      print(f'  {key}: {value:.6g}')
+    for name in (checkpoints.BEST_DIR, checkpoints.PERIODIC_DIR, checkpoints.BBOX_DIR,
+                 checkpoints.METRICS_FILE, checkpoints.CONFIG_FILE):
+      if (workdir / name).exists():
+        print(f'  {name}: {(workdir / name).absolute()}')
+  return 0
+
+
+def _define_flags() -> None:
+  from absl import flags
+  from ml_collections import config_flags
+  config_flags.DEFINE_config_file('config', DEFAULT_CONFIG, 'Training configuration file.',
+                                  lock_config=True)
+  flags.DEFINE_string('workdir', None, 'Output folder (default: workdir/<dataset name>).')
+  flags.DEFINE_string('coordinator_address', '', 'host:port of process 0 (multi-process).')
+  flags.DEFINE_integer('num_processes', 1, 'Number of processes (multi-process).')
+  flags.DEFINE_integer('process_id', 0, 'Index of this process (multi-process).')
+
+
+if __name__ == '__main__':
+  from absl import app
+  _define_flags()
+  app.run(lambda argv: sys.exit(main(argv)))
