@@ -234,9 +234,9 @@ def create_dataset(data_dir: str, name: str, split: str, *, batch_size: int, sca
     turns = allowed_turns(image_size, scale) if rotate90 else (0,)
     hflip = True if hflip is None else bool(hflip)
     ds = grain.MapDataset.range(num_records)[shard_index::shard_count]
-    if len(ds) < batch_size:
-      raise ValueError(f'{name}/{split} shard {shard_index} has {len(ds)} windows, fewer than '
-                       f'one batch of {batch_size}')
+    if num_epochs is not None and len(ds) * num_epochs < batch_size:
+      raise ValueError(f'{name}/{split} shard {shard_index} has {len(ds)} windows: '
+                       f'{num_epochs} epoch(s) make no batch of {batch_size}')
     ds = ds.shuffle(seed=seed).repeat(num_epochs)
     ds = ds.random_map(functools.partial(_train_example, hflip=hflip, turns=turns, **common),
                        seed=seed)
