@@ -23,7 +23,7 @@ from goalnet_jax import geometry
 
 SPLITS = ('train', 'val', 'test')
 IMAGE_SIZE = geometry.JAAD_IMAGE_SIZE
-DEFAULT_SIZE = 24  # training videos; val and test get a fifth each (about 1,100 windows in all)
+DEFAULT_SIZE = 24  # training videos; val and test get a fifth each (about 900 windows in all)
 FPS = 30.0
 FOCAL = 1400.0  # px, a ~69 degree horizontal field of view at 1920 px
 CAMERA_HEIGHT = 1.5  # m
@@ -63,7 +63,7 @@ class Video:
 def _video(rng: np.random.Generator, video_id: str) -> Video:
   road_half = rng.uniform(3.5, 7.0)
   sidewalk = rng.uniform(2.5, 4.5)
-  crossing_z = rng.uniform(15.0, 35.0)
+  crossing_z = rng.uniform(12.0, 30.0)
   ego_speed = rng.uniform(0.0, 5.0) / FPS
   num_frames = int(rng.integers(120, 220))
   pedestrians = []
@@ -75,7 +75,7 @@ def _video(rng: np.random.Generator, video_id: str) -> Video:
       vx, vz = -side * speed, 0.0
     else:  # walks along a sidewalk, towards or away from the camera
       x0 = side * (road_half + rng.uniform(0.5, sidewalk - 0.5))
-      z0 = rng.uniform(10.0, 45.0)
+      z0 = rng.uniform(8.0, 35.0)
       vx, vz = 0.0, rng.choice([-1.0, 1.0]) * speed
     pedestrians.append(Pedestrian(
         ped_id=f'{video_id}_{k}', x0=x0, z0=z0, vx=vx, vz=vz, height=rng.uniform(1.5, 1.9),

@@ -226,7 +226,7 @@ def create_dataset(data_dir: str, name: str, split: str, *, batch_size: int, sca
   if with_scene and not stored_scene:
     raise ValueError(f'{name!r} in {data_dir!r} was built without scenes (no --clips); pass '
                      'with_scene=False or rebuild with clips')
-  image_size = tuple(int(v) for v in metadata.get('image_size') or geometry.JAAD_IMAGE_SIZE)
+  image_size = tuple(int(v) for v in metadata['image_size'])
   canvas = geometry.padded_size(*image_size, scale)
   common = dict(source=source, scale=scale, canvas=canvas, with_scene=with_scene)
   num_records = len(source)
