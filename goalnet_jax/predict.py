@@ -1,0 +1,345 @@
+"""Trajectory prediction with a trained GoalNet (SPEC §6).
+
+``predict_fn`` is the pure, jitted core: observed boxes (and the scene) -> K goals, K centre
+trajectories and K box trajectories, all in original pixels. The encoder and the goal decoder
+run once per batch; the K trajectory decodes are one batched call over N * K (features repeated
+K times), or ``K / decode_chunk`` such calls under ``lax.map`` to bound memory for large K
+(e.g. the 2,000 samples of the KDE-NLL).
+
+Boxes come from the bbox module when the checkpoint has one; otherwise every predicted box keeps
+the last observed width and height around the predicted centre.
+
+Command line::
+
+  python -m goalnet_jax.predict --checkpoint WORKDIR --input tracks.json --output preds.json
+
+Input JSON::
+
+  {"image_size": [1080, 1920],                  # (height, width) of the camera frames
+   "tracks": [{"id": "ped_1",                    # any JSON value, copied to the output
+               "boxes": [[x1, y1, x2, y2], ...], # 15 observed boxes, original pixels
+               "scene": "frames/000123.png"}]}   # frame at the last observed step; required
+                                                 # when the model uses the scene (relative
+                                                 # paths are relative to the input file)
+
+Output JSON: ``{"image_size", "num_samples", "ttst", "predictions": [{"id", "goals" (K, 2),
+"centers" (K, 45, 2), "boxes" (K, 45, 4)}]}`` in original pixels; ``goals[0]`` is the
+soft-argmax goal under TTST.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import pathlib
+import sys
+from typing import Any, Sequence
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+
+from goalnet_jax import geometry, heatmaps, metrics, models, sampling
+
+OBSERVED_STEPS = 15
+FUTURE_STEPS = 45
+
+
+class PredictInputError(Exception):
+  """Unusable prediction input; the message is one line naming the file and field."""
+
+
+def _repeat(x: jax.Array, k: int) -> jax.Array:
+  """(N, ...) -> (N * k, ...), each sample repeated k times in a row."""
+  return jnp.repeat(x, k, axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=('model', 'num_samples', 'ttst', 'scale', 'canvas',
+                                             'decode_chunk'))
+def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None,
+               obs_boxes: jax.Array, scene: jax.Array | None, rng: jax.Array, *,
+               num_samples: int, ttst: bool, scale: float, canvas: tuple[int, int],
+               decode_chunk: int | None = None) -> dict[str, jax.Array]:
+  """K predicted futures per observed track.
+
+  Args:
+    model: the GoalNet module (static).
+    variables: its variables.
+    bbox_variables: ``BBoxWH`` variables, or None for constant last observed width/height.
+    obs_boxes: (N, 15, 4) observed boxes ``[x1, y1, x2, y2]``, original pixels.
+    scene: (N, H, W, 3) uint8 RGB padded canvas, or None when ``model.scene == 'none'``.
+    rng: PRNG key for goal sampling.
+    num_samples: K.
+    ttst: test-time sampling trick (else K goals without replacement).
+    scale: resize factor s (original pixels -> heatmap pixels).
+    canvas: (H, W) heatmap size, ``geometry.padded_size``.
+    decode_chunk: goals per trajectory-decoder call; None = all K at once. Must divide K.
+
+  Returns:
+    ``goals`` (N, K, 2), ``centers`` (N, K, 45, 2), ``boxes`` (N, K, 45, 4), all float32
+    original pixels.
+  """
+  n = obs_boxes.shape[0]
+  height, width = canvas
+  side = geometry.template_side(scale)
+  chunk = num_samples if decode_chunk is None else decode_chunk
+  if num_samples % chunk:
+    raise ValueError(f'decode_chunk={chunk} must divide num_samples={num_samples}')
+  obs_boxes = obs_boxes.astype(jnp.float32)
+  obs_centers = metrics.box_centers(obs_boxes)  # (N, 15, 2) original pixels
+  obs_maps = heatmaps.distance_maps(obs_centers * scale, height, width, side)
+  image = None if scene is None else scene.astype(jnp.float32) / 255.0
+  apply = functools.partial(model.apply, variables)
+  features = apply(apply(obs_maps, image, method=models.GoalNet.encoder_input),
+                   method=models.GoalNet.encode)
+  goal_logits = apply(features, method=models.GoalNet.decode_goal)
+  goals = sampling.goals(rng, goal_logits[..., -1], num_samples, ttst=ttst)  # (N, K, 2)
+
+  def decode(chunk_goals: jax.Array) -> jax.Array:
+    """(N, c, 2) goals -> (N, c, 45, 2) centres in heatmap pixels."""
+    c = chunk_goals.shape[1]
+    goal_maps = heatmaps.distance_maps(chunk_goals.reshape(n * c, 1, 2), height, width, side)
+    logits = apply([_repeat(f, c) for f in features], goal_maps,
+                   method=models.GoalNet.decode_traj)
+    return heatmaps.soft_argmax(logits).reshape(n, c, FUTURE_STEPS, 2)
+
+  if chunk == num_samples:
+    centers = decode(goals)
+  else:
+    chunks = goals.reshape(n, num_samples // chunk, chunk, 2).transpose(1, 0, 2, 3)
+    centers = jax.lax.map(decode, chunks).transpose(1, 0, 2, 3, 4)
+    centers = centers.reshape(n, num_samples, FUTURE_STEPS, 2)
+  centers = centers / scale
+
+  flat_centers = centers.reshape(n * num_samples, FUTURE_STEPS, 2)
+  if bbox_variables is None:
+    last = obs_boxes[:, -1]
+    wh = jnp.concatenate([jnp.repeat((last[:, 2] - last[:, 0])[:, None], FUTURE_STEPS, 1),
+                          jnp.repeat((last[:, 3] - last[:, 1])[:, None], FUTURE_STEPS, 1)], -1)
+    wh = _repeat(wh, num_samples)
+  else:
+    x150 = models.bbox_input(
+        _repeat(obs_boxes, num_samples),
+        jnp.concatenate([_repeat(obs_centers, num_samples), flat_centers], axis=1))
+    wh = models.BBoxWH().apply(bbox_variables, x150)
+  boxes = models.boxes_from_wh(flat_centers, wh).reshape(n, num_samples, FUTURE_STEPS, 4)
+  return {'goals': goals / scale, 'centers': centers, 'boxes': boxes}
+
+
+def scene_canvas(image_rgb: np.ndarray, scale: float, canvas: tuple[int, int]) -> np.ndarray:
+  """(h, w, 3) uint8 RGB original frame -> (H, W, 3) area-resized, zero-padded canvas."""
+  from data_prep import frames
+  resized = frames.resize(image_rgb, scale)
+  out = np.zeros((*canvas, 3), np.uint8)
+  h, w = min(resized.shape[0], canvas[0]), min(resized.shape[1], canvas[1])
+  out[:h, :w] = resized[:h, :w]
+  return out
+
+
+def read_scene(path: pathlib.Path, image_size: tuple[int, int], field: str) -> np.ndarray:
+  """RGB uint8 frame of ``image_size`` (height, width) from ``path``."""
+  image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+  if image is None:
+    raise PredictInputError(f'{field}: cannot read an image from {path}')
+  if image.shape[:2] != tuple(image_size):
+    raise PredictInputError(f'{field}: {path} is {image.shape[0]}x{image.shape[1]}, '
+                            f'expected image_size {image_size[0]}x{image_size[1]}')
+  return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+class Predictor:
+  """A trained GoalNet (and bbox module) ready to predict; numpy in, numpy out.
+
+  Attributes:
+    config: the training config.
+    model: the ``GoalNet`` module.
+    scale: resize factor s of the checkpoint.
+    image_size: (height, width) of the frames the model was trained on.
+  """
+
+  def __init__(self, checkpoint: str | pathlib.Path, *, num_samples: int = 20,
+               ttst: bool = True, seed: int = 0, decode_chunk: int | None = None):
+    from goalnet_jax import checkpoints
+    self.config, self.variables, self.bbox_variables = checkpoints.load_for_inference(
+        checkpoint)
+    self.model = checkpoints.model_from_config(self.config)
+    self.scale = float(self.config.data.scale)
+    self.image_size = tuple(int(v) for v in self.config.data.image_size)
+    self.num_samples = num_samples
+    self.ttst = ttst
+    self.decode_chunk = decode_chunk
+    self._rng = jax.random.key(seed)
+
+  @property
+  def uses_scene(self) -> bool:
+    return self.model.scene != 'none'
+
+  def canvas(self, image_size: Sequence[int] | None = None) -> tuple[int, int]:
+    height, width = self.image_size if image_size is None else image_size
+    return geometry.padded_size(height, width, self.scale)
+
+  def __call__(self, obs_boxes: np.ndarray, scenes: np.ndarray | None = None, *,
+               image_size: Sequence[int] | None = None, rng: jax.Array | None = None,
+               num_samples: int | None = None) -> dict[str, np.ndarray]:
+    """Predictions for (N, 15, 4) observed boxes and (N, H, W, 3) uint8 canvases (or None).
+
+    Without ``rng`` every call draws a fresh key from the predictor's own sequence.
+    """
+    if rng is None:
+      self._rng, rng = jax.random.split(self._rng)
+    if self.uses_scene and scenes is None:
+      raise ValueError(f'this model uses the scene (scene={self.model.scene!r}): pass scenes')
+    out = predict_fn(self.model, self.variables, self.bbox_variables, jnp.asarray(obs_boxes),
+                     None if not self.uses_scene else jnp.asarray(scenes), rng,
+                     num_samples=num_samples or self.num_samples, ttst=self.ttst,
+                     scale=self.scale, canvas=self.canvas(image_size),
+                     decode_chunk=self.decode_chunk)
+    return jax.tree_util.tree_map(np.asarray, out)
+
+
+# --- Input file ----------------------------------------------------------------------------
+
+
+def _number(value: Any, field: str) -> float:
+  if isinstance(value, bool) or not isinstance(value, (int, float)):
+    raise PredictInputError(f'{field}: expected a number, got {json.dumps(value)}')
+  if not math.isfinite(value):
+    raise PredictInputError(f'{field}: expected a finite number, got {value}')
+  return float(value)
+
+
+def _box(value: Any, field: str) -> list[float]:
+  if not isinstance(value, list) or len(value) != 4:
+    raise PredictInputError(f'{field}: expected [x1, y1, x2, y2], got {json.dumps(value)}')
+  box = [_number(v, f'{field}[{i}]') for i, v in enumerate(value)]
+  if not (box[2] > box[0] and box[3] > box[1]):
+    raise PredictInputError(f'{field}: inverted or empty box {box} (need x2 > x1 and y2 > y1)')
+  return box
+
+
+def parse_tracks(data: Any, *, need_scene: bool, base_dir: pathlib.Path
+                 ) -> tuple[tuple[int, int], list[Any], np.ndarray, list[pathlib.Path | None]]:
+  """Validates the input JSON (see the module docstring).
+
+  Returns:
+    ``(image_size, ids, boxes (N, 15, 4) float32, scene paths or None)``.
+
+  Raises:
+    PredictInputError: naming the first bad field, e.g. ``tracks[3].boxes[7]``.
+  """
+  if not isinstance(data, dict):
+    raise PredictInputError('input: expected a JSON object with "image_size" and "tracks"')
+  for key in ('image_size', 'tracks'):
+    if key not in data:
+      raise PredictInputError(f'{key}: missing field')
+  size = data['image_size']
+  if (not isinstance(size, list) or len(size) != 2
+      or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
+    raise PredictInputError(f'image_size: expected [height, width] positive integers, '
+                            f'got {json.dumps(size)}')
+  tracks = data['tracks']
+  if not isinstance(tracks, list) or not tracks:
+    raise PredictInputError('tracks: expected a non-empty list')
+  ids, boxes, scenes = [], [], []
+  for n, track in enumerate(tracks):
+    field = f'tracks[{n}]'
+    if not isinstance(track, dict):
+      raise PredictInputError(f'{field}: expected an object with "boxes"')
+    if 'boxes' not in track:
+      raise PredictInputError(f'{field}.boxes: missing field')
+    track_boxes = track['boxes']
+    if not isinstance(track_boxes, list) or len(track_boxes) != OBSERVED_STEPS:
+      got = len(track_boxes) if isinstance(track_boxes, list) else json.dumps(track_boxes)
+      raise PredictInputError(f'{field}.boxes: expected {OBSERVED_STEPS} boxes, got {got}')
+    boxes.append([_box(b, f'{field}.boxes[{t}]') for t, b in enumerate(track_boxes)])
+    ids.append(track.get('id', n))
+    scene = track.get('scene')
+    if scene is None:
+      if need_scene:
+        raise PredictInputError(f'{field}.scene: missing field (this model uses the scene)')
+      scenes.append(None)
+    elif not isinstance(scene, str):
+      raise PredictInputError(f'{field}.scene: expected an image path, got {json.dumps(scene)}')
+    else:
+      path = base_dir / scene
+      if need_scene and not path.is_file():
+        raise PredictInputError(f'{field}.scene: no such file {path}')
+      scenes.append(path)
+  return tuple(size), ids, np.asarray(boxes, np.float32), scenes
+
+
+def load_input(path: str | pathlib.Path, *, need_scene: bool):
+  """``parse_tracks`` of a JSON file; errors name the file."""
+  path = pathlib.Path(path)
+  try:
+    data = json.loads(path.read_text())
+  except FileNotFoundError:
+    raise PredictInputError(f'{path}: no such file') from None
+  except json.JSONDecodeError as e:
+    raise PredictInputError(f'{path}: not valid JSON ({e})') from None
+  try:
+    return parse_tracks(data, need_scene=need_scene, base_dir=path.parent)
+  except PredictInputError as e:
+    raise PredictInputError(f'{path}: {e}') from None
+
+
+def predict_file(predictor: Predictor, input_path: str | pathlib.Path,
+                 output_path: str | pathlib.Path, *, batch_size: int = 8) -> dict[str, Any]:
+  """Predicts every track of an input file and writes the output JSON; returns it."""
+  image_size, ids, boxes, scene_paths = load_input(input_path, need_scene=predictor.uses_scene)
+  canvas = predictor.canvas(image_size)
+  predictions = []
+  for start in tqdm.trange(0, len(ids), batch_size, desc='predict', unit='batch'):
+    stop = min(start + batch_size, len(ids))
+    # Pad the last batch by repeating its last track: one compiled shape for every batch.
+    take = np.minimum(np.arange(start, start + batch_size), stop - 1)
+    scenes = None
+    if predictor.uses_scene:
+      scenes = np.stack([
+          scene_canvas(read_scene(scene_paths[i], image_size, f'{input_path}: tracks[{i}].scene'),
+                       predictor.scale, canvas) for i in take])
+    out = predictor(boxes[take], scenes, image_size=image_size)
+    for j, i in enumerate(range(start, stop)):
+      predictions.append({'id': ids[i],
+                          'goals': out['goals'][j].tolist(),
+                          'centers': out['centers'][j].tolist(),
+                          'boxes': out['boxes'][j].tolist()})
+  result = {'image_size': list(image_size), 'num_samples': predictor.num_samples,
+            'ttst': predictor.ttst, 'predictions': predictions}
+  output_path = pathlib.Path(output_path)
+  output_path.parent.mkdir(parents=True, exist_ok=True)
+  output_path.write_text(json.dumps(result))
+  return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument('--checkpoint', required=True, help='training workdir or checkpoint folder')
+  parser.add_argument('--input', required=True, help='tracks JSON (see module docstring)')
+  parser.add_argument('--output', required=True, help='predictions JSON to write')
+  parser.add_argument('--num-samples', type=int, default=20, help='K futures per track')
+  parser.add_argument('--no-ttst', action='store_true', help='sample goals without TTST')
+  parser.add_argument('--batch-size', type=int, default=8)
+  parser.add_argument('--seed', type=int, default=0)
+  args = parser.parse_args(argv)
+  from goalnet_jax import checkpoints
+  try:
+    if args.num_samples < 2 or args.batch_size < 1:
+      raise PredictInputError('--num-samples must be >= 2 and --batch-size >= 1')
+    predictor = Predictor(args.checkpoint, num_samples=args.num_samples, ttst=not args.no_ttst,
+                          seed=args.seed)
+    result = predict_file(predictor, args.input, args.output, batch_size=args.batch_size)
+  except (PredictInputError, checkpoints.CheckpointError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  print(f'wrote {len(result["predictions"])} predictions to {args.output}')
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

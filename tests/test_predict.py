@@ -1,0 +1,180 @@
+"""Predictor: shapes and units of predict_fn, a checkpoint round trip, the CLI and its errors."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+
+from goalnet_jax import checkpoints, geometry, models, predict
+
+IMAGE_SIZE = (1080, 1920)
+SCALE = 0.05  # 54x96 -> canvas 64x96
+CANVAS = geometry.padded_size(*IMAGE_SIZE, SCALE)
+
+
+def random_variables(module, *args) -> dict:
+  """Variables of ``module.init(*args)`` filled with random values, without compiling init.
+
+  Kernels ~ N(0, 0.02) (numpy: no per-shape compilation), norm scales 1, biases 0.
+  """
+  rng = np.random.default_rng(0)
+
+  def fill(path, leaf):
+    name = str(path[-1].key)
+    if name in ('scale', 'bias'):
+      return np.full(leaf.shape, 1.0 if name == 'scale' else 0.0, leaf.dtype)
+    return (0.02 * rng.standard_normal(leaf.shape)).astype(leaf.dtype)
+
+  shapes = jax.eval_shape(module.init, jax.random.key(0), *args)
+  return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+def make_workdir(path: pathlib.Path, *, with_bbox: bool = True) -> pathlib.Path:
+  """A training workdir holding a random trajectory-only model (and bbox module)."""
+  config = ml_collections.ConfigDict({
+      'data': {'name': 'jaad', 'scale': SCALE, 'image_size': list(IMAGE_SIZE)},
+      'model': {'scene': 'none', 'aspp': False, 'attention': False, 'dtype': 'float32'}})
+  checkpoints.save_config(config, path)
+  h, w = CANVAS
+  variables = random_variables(checkpoints.model_from_config(config), jnp.zeros((1, h, w, 15)),
+                               jnp.zeros((1, h, w, 1)), None)
+  items = [(checkpoints.BEST_DIR, variables)]
+  if with_bbox:
+    items.append((checkpoints.BBOX_DIR, random_variables(models.BBoxWH(), jnp.zeros((1, 150)))))
+  for name, item in items:
+    mngr = checkpoints.manager(path / name, max_to_keep=1, best_metric='cmse', async_save=False)
+    checkpoints.save(mngr, 1, 'variables', item, {}, metrics={'cmse': 1.0})
+    mngr.wait_until_finished()
+    mngr.close()
+  return path
+
+
+def walking_tracks(n: int) -> np.ndarray:
+  """(n, 15, 4) boxes of pedestrians walking right at different places and speeds."""
+  t = np.arange(15, dtype=np.float32)[None, :, None]
+  start = np.stack([np.linspace(300, 1500, n), np.linspace(400, 700, n)], axis=-1)[:, None]
+  speed = np.linspace(1, 6, n)[:, None, None]
+  x1y1 = start + t * speed * np.array([1.0, 0.1])
+  return np.concatenate([x1y1, x1y1 + [60.0, 150.0]], axis=-1).astype(np.float32)
+
+
+@pytest.fixture(scope='session')
+def workdir(tmp_path_factory) -> pathlib.Path:
+  return make_workdir(tmp_path_factory.mktemp('workdir'))
+
+
+@pytest.fixture(scope='session')
+def predictor(workdir) -> predict.Predictor:
+  return predict.Predictor(workdir, num_samples=4)
+
+
+def test_predictor_shapes_units_and_determinism(predictor):
+  obs = walking_tracks(3)
+  key = jax.random.key(0)
+  out = predictor(obs, rng=key)
+  assert out['goals'].shape == (3, 4, 2)
+  assert out['centers'].shape == (3, 4, 45, 2)
+  assert out['boxes'].shape == (3, 4, 45, 4)
+  assert all(np.isfinite(v).all() for v in out.values())
+  # Original pixels: inside the (padded) canvas divided by s.
+  limit = np.array(CANVAS[::-1]) / SCALE
+  assert (out['centers'] >= 0).all() and (out['centers'] <= limit).all()
+  np.testing.assert_allclose((out['boxes'][..., :2] + out['boxes'][..., 2:]) / 2,
+                             out['centers'], atol=1e-3)
+  again = predictor(obs, rng=key)
+  np.testing.assert_array_equal(out['boxes'], again['boxes'])
+
+
+def test_chunked_decode_and_box_fallback(predictor):
+  obs = walking_tracks(3)
+  key = jax.random.key(0)
+  whole = predictor(obs, rng=key)  # same shapes as above: no new compilation
+  chunked = predict.predict_fn(predictor.model, predictor.variables, None, jnp.asarray(obs),
+                               None, key, num_samples=4, ttst=True, scale=SCALE,
+                               canvas=CANVAS, decode_chunk=2)
+  np.testing.assert_array_equal(whole['goals'], chunked['goals'])
+  np.testing.assert_allclose(whole['centers'], chunked['centers'], atol=1e-3)
+  # Without a bbox module every box keeps the last observed size.
+  size = np.asarray(chunked['boxes'][..., 2:] - chunked['boxes'][..., :2])
+  last = obs[:, -1, 2:] - obs[:, -1, :2]
+  np.testing.assert_allclose(size, np.broadcast_to(last[:, None, None], size.shape), atol=1e-3)
+
+
+def _track_json(boxes: np.ndarray, **extra) -> dict:
+  return {'image_size': list(IMAGE_SIZE),
+          'tracks': [{'id': f'p{i}', 'boxes': b.tolist(), **extra} for i, b in enumerate(boxes)]}
+
+
+def test_cli_writes_predictions(workdir, tmp_path):
+  tracks = tmp_path / 'tracks.json'
+  # 5 tracks in batches of 3 (the last one padded): the shapes compiled above.
+  tracks.write_text(json.dumps(_track_json(walking_tracks(5))))
+  out = tmp_path / 'preds.json'
+  args = ['--checkpoint', str(workdir), '--input', str(tracks), '--output', str(out),
+          '--num-samples', '4', '--batch-size', '3']
+  assert predict.main(args) == 0
+  result = json.loads(out.read_text())
+  assert [p['id'] for p in result['predictions']] == ['p0', 'p1', 'p2', 'p3', 'p4']
+  first = result['predictions'][0]
+  assert np.asarray(first['boxes']).shape == (4, 45, 4)
+  assert np.asarray(first['goals']).shape == (4, 2)
+  assert result['ttst'] is True and result['num_samples'] == 4
+
+
+def _bad(data_edit):
+  data = _track_json(walking_tracks(4))
+  data_edit(data)
+  return data
+
+
+@pytest.mark.parametrize('edit, field', [
+    (lambda d: d['tracks'][3]['boxes'].pop(), 'tracks[3].boxes: expected 15 boxes, got 14'),
+    (lambda d: d['tracks'][3]['boxes'][7].__setitem__(2, float('nan')), 'tracks[3].boxes[7][2]'),
+    (lambda d: d['tracks'][1]['boxes'][7].__setitem__(1, 'a'), 'tracks[1].boxes[7][1]'),
+    (lambda d: d['tracks'][2]['boxes'].__setitem__(0, [10, 10, 5, 20]),
+     'tracks[2].boxes[0]: inverted'),
+    (lambda d: d['tracks'][0]['boxes'].__setitem__(4, [1, 2, 3]), 'tracks[0].boxes[4]'),
+    (lambda d: d['tracks'][2].pop('boxes'), 'tracks[2].boxes: missing field'),
+    (lambda d: d.pop('image_size'), 'image_size: missing field'),
+    (lambda d: d.__setitem__('image_size', [1080]), 'image_size: expected'),
+    (lambda d: d.__setitem__('tracks', []), 'tracks: expected a non-empty list'),
+])
+def test_bad_input_names_the_field(edit, field):
+  with pytest.raises(predict.PredictInputError, match=None) as info:
+    predict.parse_tracks(_bad(edit), need_scene=False, base_dir=pathlib.Path('.'))
+  message = str(info.value)
+  assert field in message and '\n' not in message
+
+
+def test_scene_required_and_cli_error_exit(workdir, tmp_path, capsys):
+  with pytest.raises(predict.PredictInputError, match=r'tracks\[0\]\.scene: missing field'):
+    predict.parse_tracks(_track_json(walking_tracks(1)), need_scene=True, base_dir=tmp_path)
+  with pytest.raises(predict.PredictInputError, match=r'tracks\[0\]\.scene: no such file'):
+    predict.parse_tracks(_track_json(walking_tracks(1), scene='missing.png'), need_scene=True,
+                         base_dir=tmp_path)
+  bad = tmp_path / 'bad.json'
+  data = _track_json(walking_tracks(2))
+  data['tracks'][1]['boxes'][7][0] = float('inf')
+  bad.write_text(json.dumps(data))
+  code = predict.main(['--checkpoint', str(workdir), '--input', str(bad),
+                       '--output', str(tmp_path / 'o.json')])
+  err = capsys.readouterr().err.strip()
+  assert code == 2
+  assert err.startswith('error: ') and 'bad.json: tracks[1].boxes[7][0]' in err
+  assert len(err.splitlines()) == 1
+  code = predict.main(['--checkpoint', str(tmp_path / 'nowhere'), '--input', str(bad),
+                       '--output', str(tmp_path / 'o.json')])
+  assert code == 2
+
+
+def test_scene_canvas_pads_bottom_right():
+  image = np.full((1080, 1920, 3), 200, np.uint8)
+  canvas = predict.scene_canvas(image, SCALE, CANVAS)
+  assert canvas.shape == (*CANVAS, 3)
+  assert (canvas[:54, :96] == 200).all() and (canvas[54:] == 0).all()
