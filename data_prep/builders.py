@@ -24,6 +24,7 @@ is written, so an interrupted build leaves nothing that loads.
 
 from __future__ import annotations
 
+import abc
 import itertools
 import pathlib
 from collections.abc import Callable, Iterator
@@ -90,15 +91,17 @@ class _WindowsBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
         metadata=tfds.core.MetadataDict(scale=self._scale, with_scene=self._with_scene(),
                                         image_size=None))
 
+  @abc.abstractmethod
   def _with_scene(self) -> bool:
-    raise NotImplementedError
+    """Whether the examples carry scene frames."""
 
+  @abc.abstractmethod
   def load_windows(self, split: str) -> common.Windows:
-    raise NotImplementedError
+    """The windows of ``split`` in record order."""
 
+  @abc.abstractmethod
   def _scene_jpegs(self, windows: common.Windows, rows: np.ndarray) -> dict[int, bytes]:
     """JPEG bytes by frame of the windows ``rows`` (all from one video)."""
-    raise NotImplementedError
 
   def split_windows(self) -> dict[str, common.Windows]:
     """Every split's windows (parsed once per builder)."""
@@ -147,8 +150,9 @@ class _AnnotatedBuilder(_WindowsBuilder, skip_registration=True):
   def _with_scene(self) -> bool:
     return self._clips is not None
 
+  @abc.abstractmethod
   def _load(self, root, split: str) -> common.Windows:
-    raise NotImplementedError
+    """The windows of ``split`` of the annotations under ``root``."""
 
   def load_windows(self, split: str) -> common.Windows:
     if self._root is None:

@@ -105,13 +105,12 @@ def decode_scene(data: bytes, image_size: tuple[int, int], scale: float) -> np.n
 
   The stored scene is resized (area interpolation) when it was built at another scale.
   """
-  image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-  if image is None:
-    raise ValueError('scene_jpeg is not a decodable image')
+  from data_prep import frames
+  image = frames.decode_jpeg(data)
   height, width = geometry.scaled_size(*image_size, scale)
   if image.shape[:2] != (height, width):
     image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-  return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+  return image
 
 
 def pad_scene(image: np.ndarray, canvas: tuple[int, int]) -> np.ndarray:
