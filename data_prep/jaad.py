@@ -14,7 +14,6 @@ import pathlib
 from data_prep import common
 
 SPLITS = ('train', 'val', 'test')
-IMAGE_SIZE = (1080, 1920)
 
 
 def _keep_id(track_id: str) -> bool:

@@ -20,7 +20,6 @@ SPLIT_SETS = {
     'test': ('set03',),
 }
 SPLITS = tuple(SPLIT_SETS)
-IMAGE_SIZE = (1080, 1920)
 _SUFFIX = '_annt.xml'
 
 

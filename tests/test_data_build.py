@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import tensorflow_datasets as tfds
 
-from data_prep import build, builders, common, frames, synthetic
+from data_prep import build, builders, common, frames, jaad, synthetic
 from data_prep import testing as h
 from goalnet_jax import input_pipeline
 
@@ -54,7 +54,6 @@ def test_jaad_records_hold_windows_and_scenes(small_jaad, tmp_path):
   assert info.metadata['scale'] == 0.5 and info.metadata['with_scene'] is True
   assert info.metadata['image_size'] == [HEIGHT, WIDTH]
   source = tfds.data_source('jaad', split='train', data_dir=str(tmp_path / 'a'), download=False)
-  from data_prep import jaad
   windows = jaad.load_windows(root, 'train')
   assert len(source) == len(windows) == 5
   for i in range(len(source)):
