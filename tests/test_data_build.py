@@ -166,3 +166,22 @@ def test_cli_errors_are_one_line(small_jaad, tmp_path, capsys):
                                                 'test': ['video_0001']})
   assert "split 'val'" in _cli_error(['jaad', '--root', empty] + data, capsys)
   assert not (tmp_path / 'data' / 'jaad' / '1.0.0').exists()
+
+
+def test_debris_of_a_killed_build_is_not_loaded_and_gets_replaced(small_jaad, tmp_path):
+  root, clips = small_jaad
+  # What a SIGKILL can leave: TFDS's temporary folder, or a version folder without its info.
+  (tmp_path / 'jaad' / 'incomplete.X1_1.0.0').mkdir(parents=True)
+  (tmp_path / 'jaad' / 'incomplete.X1_1.0.0' / 'jaad-train.array_record-00000-of-00001'
+   ).write_bytes(b'partial')
+  version = builders.version_dir(tmp_path, 'jaad')
+  version.mkdir()
+  (version / 'jaad-train.array_record-00000-of-00001').write_bytes(b'partial')
+  assert not build.dataset_exists(tmp_path, 'jaad')
+  with pytest.raises(input_pipeline.DatasetNotFoundError):
+    input_pipeline.create_dataset(str(tmp_path), 'jaad', 'train', batch_size=1, scale=0.5,
+                                  train=False)
+  _build(tmp_path, root, clips)
+  assert build.dataset_exists(tmp_path, 'jaad')
+  assert len(tfds.data_source('jaad', split='train', data_dir=str(tmp_path),
+                              download=False)) == 5
