@@ -29,6 +29,10 @@ Augmentation, in original-pixel coordinates with the frame spanning ``[0, W] x [
   heatmap canvas, so that every batch has the configured jit shape. For the usual landscape
   frames (a non-square canvas) that is the half turn ``(x, y) -> (W - x, H - y)``; all four
   quarter turns are drawn only when the transposed frame has the same canvas.
+
+Scene and centres agree exactly when ``W * scale`` and ``H * scale`` are integers (1920x1080
+at 1/4 or 1/8); otherwise the resized size is rounded (``geometry.scaled_size``) and a mirrored
+axis is off by at most half a heatmap pixel (1080 / 16 = 67.5 is stored as 68 rows).
 """
 
 from __future__ import annotations
