@@ -61,7 +61,7 @@ def _repeat(x: jax.Array, k: int) -> jax.Array:
 @functools.partial(jax.jit, static_argnames=('model', 'num_samples', 'ttst', 'scale', 'canvas',
                                              'decode_chunk'))
 def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None,
-               obs_boxes: jax.Array, scene: jax.Array | None, rng: jax.Array, *,
+               obs_boxes: jax.Array, scene: jax.Array | None, keys: jax.Array, *,
                num_samples: int, ttst: bool, scale: float, canvas: tuple[int, int],
                decode_chunk: int | None = None) -> dict[str, jax.Array]:
   """K predicted futures per observed track.
@@ -72,7 +72,8 @@ def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None
     bbox_variables: ``BBoxWH`` variables, or None for constant last observed width/height.
     obs_boxes: (N, 15, 4) observed boxes ``[x1, y1, x2, y2]``, original pixels.
     scene: (N, H, W, 3) uint8 RGB padded canvas, or None when ``model.scene == 'none'``.
-    rng: PRNG key for goal sampling.
+    keys: (N,) PRNG keys for goal sampling, one per track (a track's predictions do not
+      depend on the other tracks of the batch).
     num_samples: K.
     ttst: test-time sampling trick (else K goals without replacement).
     scale: resize factor s (original pixels -> heatmap pixels).
@@ -97,7 +98,7 @@ def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None
   features = apply(apply(obs_maps, image, method=models.GoalNet.encoder_input),
                    method=models.GoalNet.encode)
   goal_logits = apply(features, method=models.GoalNet.decode_goal)
-  goals = sampling.goals(rng, goal_logits[..., -1], num_samples, ttst=ttst)  # (N, K, 2)
+  goals = sampling.goals(keys, goal_logits[..., -1], num_samples, ttst=ttst)  # (N, K, 2)
 
   def decode(chunk_goals: jax.Array) -> jax.Array:
     """(N, c, 2) goals -> (N, c, 45, 2) centres in heatmap pixels."""
@@ -184,20 +185,26 @@ class Predictor:
 
   def __call__(self, obs_boxes: np.ndarray, scenes: np.ndarray | None = None, *,
                image_size: Sequence[int] | None = None, rng: jax.Array | None = None,
-               num_samples: int | None = None) -> dict[str, np.ndarray]:
+               num_samples: int | None = None, ttst: bool | None = None,
+               decode_chunk: int | None = None) -> dict[str, np.ndarray]:
     """Predictions for (N, 15, 4) observed boxes and (N, H, W, 3) uint8 canvases (or None).
 
-    Without ``rng`` every call draws a fresh key from the predictor's own sequence.
+    ``rng``: one key (split into one per track) or (N,) keys; without it every call draws a
+    fresh key from the predictor's own sequence. ``num_samples``, ``ttst`` and
+    ``decode_chunk`` override the predictor's settings for this call.
     """
     if rng is None:
       self._rng, rng = jax.random.split(self._rng)
+    n = len(obs_boxes)
+    keys = rng if rng.shape == (n,) else jax.random.split(rng, n)
     if self.uses_scene and scenes is None:
       raise ValueError(f'this model uses the scene (scene={self.model.scene!r}): pass scenes')
     out = predict_fn(self.model, self.variables, self.bbox_variables, jnp.asarray(obs_boxes),
-                     None if not self.uses_scene else jnp.asarray(scenes), rng,
-                     num_samples=num_samples or self.num_samples, ttst=self.ttst,
+                     None if not self.uses_scene else jnp.asarray(scenes), keys,
+                     num_samples=num_samples or self.num_samples,
+                     ttst=self.ttst if ttst is None else ttst,
                      scale=self.scale, canvas=self.canvas(image_size),
-                     decode_chunk=self.decode_chunk)
+                     decode_chunk=decode_chunk or self.decode_chunk)
     return jax.tree_util.tree_map(np.asarray, out)
 
 

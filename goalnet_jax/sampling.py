@@ -16,6 +16,7 @@ replacement (Gumbel top-k).
 
 Goals are (x, y) = (column, row) in heatmap pixels. Everything is a pure function of arrays and
 keys; one call handles a whole batch (vmap over samples, ``lax.while_loop`` for k-means).
+Every map has its own key, so a sample's goals do not depend on the batch it is in.
 
 Differences from ``kmeans_pytorch``: an empty cluster keeps its previous centre (instead of
 jumping to a random sample every iteration, which can keep the loop from ever converging when
@@ -45,30 +46,29 @@ def _pixel_xy(flat_index: jax.Array, width: int) -> jax.Array:
 
 def sample_pixels(key: jax.Array, probs: jax.Array, num_samples: int,
                   rel_threshold: float = REL_THRESHOLD) -> jax.Array:
-  """Pixel positions drawn with replacement in proportion to a thresholded map.
+  """Pixel positions drawn with replacement in proportion to one thresholded map.
 
   Inverse-CDF sampling: O(num_samples * log(H * W)) instead of the Gumbel-max trick's
   O(num_samples * H * W), which would not fit in memory at 288x480 for 10,000 samples.
 
   Args:
     key: PRNG key.
-    probs: (N, H, W) non-negative values (the sigmoid goal map).
-    num_samples: draws per map.
+    probs: (H, W) non-negative values (the sigmoid goal map).
+    num_samples: number of draws.
     rel_threshold: values below ``rel_threshold * max`` are zeroed first.
 
   Returns:
-    (N, num_samples, 2) float32 (x, y) heatmap pixels.
+    (num_samples, 2) float32 (x, y) heatmap pixels.
   """
-  n, h, w = probs.shape
-  flat = probs.reshape(n, h * w).astype(jnp.float32)
-  flat = jnp.where(flat >= rel_threshold * flat.max(axis=1, keepdims=True), flat, 0.0)
-  cdf = jnp.cumsum(flat, axis=1)
-  u = jax.random.uniform(key, (n, num_samples)) * cdf[:, -1:]
-  index = jax.vmap(functools.partial(jnp.searchsorted, side='right'))(cdf, u)
+  h, w = probs.shape
+  flat = probs.reshape(h * w).astype(jnp.float32)
+  flat = jnp.where(flat >= rel_threshold * flat.max(), flat, 0.0)
+  cdf = jnp.cumsum(flat)
+  u = jax.random.uniform(key, (num_samples,)) * cdf[-1]
+  index = jnp.searchsorted(cdf, u, side='right')
   # u can round up to the total; never return a zero-mass pixel past the last positive one.
-  last_positive = h * w - 1 - jnp.argmax(flat[:, ::-1] > 0, axis=1)
-  index = jnp.minimum(index, last_positive[:, None])
-  return _pixel_xy(index, w)
+  last_positive = h * w - 1 - jnp.argmax(flat[::-1] > 0)
+  return _pixel_xy(jnp.minimum(index, last_positive), w)
 
 
 def kmeans(key: jax.Array, points: jax.Array, num_clusters: int, *,
@@ -107,54 +107,60 @@ def kmeans(key: jax.Array, points: jax.Array, num_clusters: int, *,
 
 
 @functools.partial(jax.jit, static_argnames=('num_goals', 'num_pixel_samples', 'max_iter'))
-def ttst_goals(key: jax.Array, goal_logits: jax.Array, num_goals: int = 20, *,
+def ttst_goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int = 20, *,
                num_pixel_samples: int = NUM_PIXEL_SAMPLES,
                rel_threshold: float = REL_THRESHOLD,
                max_iter: int = KMEANS_MAX_ITER, tol: float = KMEANS_TOL) -> jax.Array:
   """Goals by the test-time sampling trick.
 
   Args:
-    key: PRNG key.
+    keys: (N,) PRNG keys, one per map: a sample's goals do not depend on the rest of the batch.
     goal_logits: (N, H, W) logits of the last future step (45).
     num_goals: K; goal 0 is the soft-argmax, goals 1..K-1 are k-means centres.
 
   Returns:
     (N, K, 2) float32 (x, y) heatmap pixels.
   """
-  sample_key, init_key = jax.random.split(key)
   first = heatmaps.soft_argmax(goal_logits[..., None])  # (N, 1, 2)
-  samples = sample_pixels(sample_key, jax.nn.sigmoid(goal_logits), num_pixel_samples,
-                          rel_threshold)
-  init_keys = jax.random.split(init_key, goal_logits.shape[0])
-  cluster = functools.partial(kmeans, num_clusters=num_goals - 1, max_iter=max_iter, tol=tol)
-  centres = jax.vmap(cluster)(init_keys, samples)
-  return jnp.concatenate([first.astype(jnp.float32), centres], axis=1)
+
+  def centres(key, logits):
+    sample_key, init_key = jax.random.split(key)
+    samples = sample_pixels(sample_key, jax.nn.sigmoid(logits), num_pixel_samples,
+                            rel_threshold)
+    return kmeans(init_key, samples, num_goals - 1, max_iter=max_iter, tol=tol)
+
+  return jnp.concatenate([first.astype(jnp.float32), jax.vmap(centres)(keys, goal_logits)],
+                         axis=1)
 
 
 @functools.partial(jax.jit, static_argnames=('num_goals',))
-def sample_goals(key: jax.Array, goal_logits: jax.Array, num_goals: int = 20) -> jax.Array:
+def sample_goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int = 20) -> jax.Array:
   """``num_goals`` distinct pixels drawn from the sigmoid map without replacement.
 
   Gumbel top-k on log(sigmoid(logits)): equivalent to sequential draws without replacement in
   proportion to the sigmoid values.
 
   Args:
-    key: PRNG key.
+    keys: (N,) PRNG keys, one per map.
     goal_logits: (N, H, W) logits of the last future step.
     num_goals: K <= H * W.
 
   Returns:
     (N, K, 2) float32 (x, y) heatmap pixels.
   """
-  n, h, w = goal_logits.shape
-  log_p = jax.nn.log_sigmoid(goal_logits.reshape(n, h * w).astype(jnp.float32))
-  _, index = jax.lax.top_k(log_p + jax.random.gumbel(key, log_p.shape), num_goals)
-  return _pixel_xy(index, w)
+  _, h, w = goal_logits.shape
+
+  def draw(key, logits):
+    log_p = jax.nn.log_sigmoid(logits.reshape(h * w).astype(jnp.float32))
+    _, index = jax.lax.top_k(log_p + jax.random.gumbel(key, log_p.shape), num_goals)
+    return _pixel_xy(index, w)
+
+  return jax.vmap(draw)(keys, goal_logits)
 
 
-def goals(key: jax.Array, goal_logits: jax.Array, num_goals: int, *, ttst: bool = True
+def goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int, *, ttst: bool = True
           ) -> jax.Array:
-  """(N, K, 2) goals from (N, H, W) step-45 logits, with or without TTST."""
+  """(N, K, 2) goals from (N, H, W) step-45 logits and (N,) keys, with or without TTST."""
   if ttst:
-    return ttst_goals(key, goal_logits, num_goals)
-  return sample_goals(key, goal_logits, num_goals)
+    return ttst_goals(keys, goal_logits, num_goals)
+  return sample_goals(keys, goal_logits, num_goals)

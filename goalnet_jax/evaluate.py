@@ -1,0 +1,357 @@
+"""Scores a trained GoalNet (or the constant-velocity baseline) with the paper's Table 2 metrics.
+
+Command line::
+
+  # A trained model on the TFDS records of its config (test split, best of 20, TTST):
+  python -m goalnet_jax.evaluate --checkpoint workdir/jaad [--split test] [--num-samples 20] \\
+      [--no-ttst] [--nll-samples 2000] [--batch-size 8] [--max-windows N] [--output PREFIX]
+  # The constant-velocity baseline straight from the annotations (no checkpoint, no records):
+  python -m goalnet_jax.evaluate --baseline cv --dataset jaad --data-root data/JAAD --split test
+
+It prints one row of Table 2 (MSE 0.5/1.0/1.5 s, C_MSE, CF_MSE, NLL; SPEC §7) and writes it to
+``PREFIX.json`` and ``PREFIX.md`` (default prefix: ``<checkpoint>/eval_<split>`` or
+``eval_cv_<split>``).
+
+``--dataset synthetic`` without ``--data-dir`` scores the windows of ``data_prep.synthetic``'s
+generator (default size and seed).
+
+Settings come from ``--config`` (a config file like ``configs/jaad.py``) or else the checkpoint's
+``config.json``; ``--dataset``/``--data-dir`` override ``config.data.name``/``data_dir``. The
+model (and its scale) always come from the checkpoint.
+
+Sums of per-window metrics are accumulated under the padding mask and divided once at the end,
+and every window's sampling key is derived from its record index, so the numbers do not depend
+on the batch size. The KDE-NLL uses ``--nll-samples`` futures per window drawn without TTST (the
+trick clusters goals for best-of-K and has no meaning for 2,000 draws), computed in float64; it
+needs the bbox module: with constant box sizes the 4-D box samples are degenerate and the KDE
+undefined. A window whose K boxes are degenerate all the same gives NaN, as scipy's
+``LinAlgError`` does in the BiTraP code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import pathlib
+import sys
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import tqdm
+
+from goalnet_jax import baselines, metrics
+
+OBSERVED_STEPS = 15
+COLUMNS = (('mse_15', 'MSE 0.5s'), ('mse_30', 'MSE 1.0s'), ('mse_45', 'MSE 1.5s'),
+           ('cmse', 'C_MSE'), ('cfmse', 'CF_MSE'), ('kde_nll', 'NLL'))
+Batch = dict[str, np.ndarray]
+PredictBatch = Callable[[Batch, int, bool, int], np.ndarray]
+
+
+class EvaluationError(Exception):
+  """Evaluation cannot run; the message is one line naming the flag, file or field."""
+
+
+# --- Accumulation --------------------------------------------------------------------------
+
+
+@jax.jit
+def _trajectory_sums(pred_bbox: jax.Array, gt_bbox: jax.Array, mask: jax.Array):
+  return metrics.masked_sums(metrics.trajectory_metrics_per_sample(pred_bbox, gt_bbox), mask)
+
+
+@jax.jit
+def _nll_sum_jit(pred_bbox: jax.Array, gt_bbox: jax.Array, mask: jax.Array):
+  return metrics.masked_sums({'kde_nll': metrics.kde_nll_per_sample(pred_bbox, gt_bbox)}, mask)
+
+
+def _nll_sum(pred_bbox: np.ndarray, gt_bbox: np.ndarray, mask: np.ndarray):
+  """KDE-NLL sum in float64: box samples a few pixels apart around coordinates of ~1000
+  (x1 and x2 moving together) give covariances that float32 Cholesky cannot factor."""
+  with jax.enable_x64(True):
+    sums = _nll_sum_jit(jnp.asarray(pred_bbox, jnp.float64), jnp.asarray(gt_bbox, jnp.float64),
+                        jnp.asarray(mask))
+    return {k: float(v) for k, v in sums.items()}
+
+
+def evaluate_batches(batches: Iterable[Batch], predict_batch: PredictBatch, *,
+                     num_samples: int, ttst: bool = True, nll_samples: int = 0,
+                     total: int | None = None) -> dict[str, float]:
+  """Table 2 metrics over batches.
+
+  Args:
+    batches: dicts with ``boxes`` (B, 60, 4) original pixels, ``mask`` (B,) bool and ``index``
+      (B,) record indices (fixed B, padding masked out).
+    predict_batch: ``(batch, num_samples, ttst, salt) -> (B, K, 45, 4)`` predicted boxes;
+      ``salt`` separates the random streams of the best-of-K and the NLL draws.
+    num_samples: K of the best-of-K metrics.
+    ttst: passed to ``predict_batch`` for the best-of-K draws.
+    nll_samples: futures per window for the KDE-NLL (0: no NLL).
+    total: number of batches, for the progress bar.
+
+  Returns:
+    Means over the valid windows of ``metrics.TRAJECTORY_METRICS`` (+ ``kde_nll``) and
+    ``num_windows``.
+  """
+  sums: dict[str, float] = {}
+  count = 0
+  for batch in tqdm.tqdm(batches, total=total, desc='evaluate', unit='batch',
+                         dynamic_ncols=True):
+    mask = np.asarray(batch['mask'], bool)
+    gt = np.asarray(batch['boxes'][:, OBSERVED_STEPS:])
+    parts = [_trajectory_sums(jnp.asarray(predict_batch(batch, num_samples, ttst, 0)),
+                              jnp.asarray(gt, jnp.float32), mask)]
+    if nll_samples:
+      parts.append(_nll_sum(np.asarray(predict_batch(batch, nll_samples, False, 1)), gt, mask))
+    for part in parts:
+      for key, value in part.items():
+        # Python floats (double) accumulate: no float32 drift over thousands of windows.
+        sums[key] = sums.get(key, 0.0) + float(value)
+    count += int(mask.sum())
+  if count == 0:
+    raise EvaluationError('no windows to evaluate')
+  result = {key: value / count for key, value in sums.items()}
+  result['num_windows'] = count
+  return result
+
+
+# --- Batches -------------------------------------------------------------------------------
+
+
+def window_batches(boxes: np.ndarray, batch_size: int) -> Iterator[Batch]:
+  """Fixed-size batches of (N, 60, 4) windows, the last padded (mask False, index -1)."""
+  for start in range(0, len(boxes), batch_size):
+    chunk = boxes[start:start + batch_size]
+    valid = len(chunk)
+    pad = batch_size - valid
+    yield {'boxes': np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)]),
+           'mask': np.arange(batch_size) < valid,
+           'index': np.concatenate([np.arange(start, start + valid), np.full(pad, -1)])}
+
+
+def limit_windows(batches: Iterable[Batch], max_windows: int | None) -> Iterator[Batch]:
+  """The windows with record index < max_windows (all when None), in batches of one size."""
+  for batch in batches:
+    if max_windows is None:
+      yield batch
+      continue
+    index = np.asarray(batch['index'])
+    mask = np.asarray(batch['mask'], bool) & (index >= 0) & (index < max_windows)
+    if not mask.any():
+      return
+    yield {**batch, 'mask': mask}
+
+
+def annotation_windows(name: str, root: str | None, split: str) -> np.ndarray:
+  """(N, 60, 4) windows of a split parsed from the annotations (``data_prep``)."""
+  from data_prep import jaad, pie, synthetic
+  if name == 'synthetic':
+    return synthetic.load_windows(split).boxes
+  loaders = {'jaad': jaad.load_windows, 'pie': pie.load_windows}
+  if name not in loaders:
+    raise EvaluationError(f'--dataset: unknown dataset {name!r} (jaad, pie or synthetic)')
+  if root is None:
+    raise EvaluationError(f'--data-root: needed to parse {name} annotations')
+  return loaders[name](root, split).boxes
+
+
+# --- Predictors ----------------------------------------------------------------------------
+
+
+def constant_velocity_batch(batch: Batch, num_samples: int, ttst: bool, salt: int
+                            ) -> np.ndarray:
+  """(B, 1, 45, 4): the deterministic constant-velocity prediction (K = 1)."""
+  del num_samples, ttst, salt
+  obs = jnp.asarray(batch['boxes'][:, :OBSERVED_STEPS], jnp.float32)
+  return baselines.constant_velocity(obs)[:, None]
+
+
+def model_batch_fn(predictor, seed: int, decode_chunk: int = 20) -> PredictBatch:
+  """``PredictBatch`` of a ``predict.Predictor``.
+
+  Window keys are fold_in(fold_in(key(seed), salt), record index). Draws of more than
+  ``decode_chunk`` futures are decoded ``gcd(K, decode_chunk)`` goals per call.
+  """
+  base = jax.random.key(seed)
+  keys_of = jax.jit(jax.vmap(lambda salt, i: jax.random.fold_in(jax.random.fold_in(base, salt),
+                                                                 i), in_axes=(None, 0)))
+
+  def predict_batch(batch: Batch, num_samples: int, ttst: bool, salt: int) -> np.ndarray:
+    keys = keys_of(salt, jnp.asarray(batch['index'], jnp.int32))
+    scenes = batch.get('scene') if predictor.uses_scene else None
+    if predictor.uses_scene and scenes is None:
+      raise EvaluationError('the model uses the scene but the batches have none '
+                            '(records built without clips?)')
+    chunk = math.gcd(num_samples, decode_chunk) if num_samples > decode_chunk else None
+    return predictor(batch['boxes'][:, :OBSERVED_STEPS], scenes, rng=keys,
+                     num_samples=num_samples, ttst=ttst, decode_chunk=chunk)['boxes']
+
+  return predict_batch
+
+
+# --- Output --------------------------------------------------------------------------------
+
+
+def format_row(name: str, result: dict[str, float]) -> str:
+  """Markdown table row; MSEs rounded to integers as in the paper, NLL to one decimal."""
+  cells = []
+  for key, _ in COLUMNS:
+    value = result.get(key)
+    if value is None or not math.isfinite(value):
+      cells.append('–')
+    else:
+      cells.append(f'{value:.1f}' if key == 'kde_nll' else f'{value:.0f}')
+  return f'| {name} | ' + ' | '.join(cells) + ' |'
+
+
+def markdown_table(name: str, result: dict[str, float]) -> str:
+  header = '| method | ' + ' | '.join(title for _, title in COLUMNS) + ' |'
+  rule = '|---|' + '---:|' * len(COLUMNS)
+  return '\n'.join([header, rule, format_row(name, result)]) + '\n'
+
+
+def write_results(prefix: str | pathlib.Path, name: str, result: dict[str, Any],
+                  settings: dict[str, Any]) -> tuple[pathlib.Path, pathlib.Path]:
+  prefix = pathlib.Path(prefix)
+  prefix.parent.mkdir(parents=True, exist_ok=True)
+  json_path, md_path = prefix.with_name(prefix.name + '.json'), prefix.with_name(
+      prefix.name + '.md')
+  json_path.write_text(json.dumps({'method': name, 'metrics': result, 'settings': settings},
+                                  indent=2) + '\n')
+  md_path.write_text(markdown_table(name, result))
+  return json_path, md_path
+
+
+# --- Command line --------------------------------------------------------------------------
+
+
+def load_config_file(path: str) -> ml_collections.ConfigDict:
+  """``get_config()`` of a config file such as ``configs/jaad.py``."""
+  file = pathlib.Path(path)
+  if not file.is_file():
+    raise EvaluationError(f'--config: no such file {file}')
+  spec = importlib.util.spec_from_file_location(f'_config_{file.stem}', file)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  if not hasattr(module, 'get_config'):
+    raise EvaluationError(f'--config: {file} has no get_config()')
+  return module.get_config()
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+  parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument('--checkpoint', help='training workdir or checkpoint folder')
+  parser.add_argument('--config', help='config file (default: the checkpoint\'s config.json)')
+  parser.add_argument('--baseline', choices=['cv'], help='score constant velocity instead')
+  parser.add_argument('--split', default='test', choices=['train', 'val', 'test'])
+  parser.add_argument('--dataset', help='override config.data.name (jaad, pie, synthetic)')
+  parser.add_argument('--data-dir', help='override config.data.data_dir (TFDS records)')
+  parser.add_argument('--data-root', help='parse these annotations instead of reading records '
+                      '(baseline or trajectory-only models)')
+  parser.add_argument('--num-samples', type=int, default=20, help='K of best-of-K')
+  parser.add_argument('--no-ttst', action='store_true', help='goals without TTST')
+  parser.add_argument('--nll-samples', type=int, default=2000,
+                      help='futures per window for the KDE-NLL (0: skip)')
+  parser.add_argument('--decode-chunk', type=int, default=20,
+                      help='most goals per trajectory-decoder call (bounds memory for the '
+                      'NLL draws)')
+  parser.add_argument('--batch-size', type=int, default=8)
+  parser.add_argument('--max-windows', type=int, help='only the first N windows of the split')
+  parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--output', help='output prefix for .json and .md')
+  return parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
+  """Evaluates as the flags say; returns (method name, metrics, output prefix)."""
+  from goalnet_jax import checkpoints, predict
+  if (args.checkpoint is None) == (args.baseline is None):
+    raise EvaluationError('pass exactly one of --checkpoint and --baseline')
+  for flag in ('num_samples', 'batch_size'):
+    if getattr(args, flag) < 1:
+      raise EvaluationError(f'--{flag.replace("_", "-")} must be positive')
+  if args.nll_samples < 0 or 0 < args.nll_samples < 5:
+    raise EvaluationError('--nll-samples must be 0 (skip) or at least 5 (a 4-D KDE)')
+  config = load_config_file(args.config) if args.config else None
+  predictor = None
+  if args.checkpoint:
+    predictor = predict.Predictor(args.checkpoint, num_samples=args.num_samples,
+                                  ttst=not args.no_ttst, seed=args.seed)
+    config = config or predictor.config
+  name = args.dataset or (config.data.name if config else None)
+  if name is None:
+    raise EvaluationError('--dataset: needed without --config or --checkpoint')
+  settings = {'dataset': name, 'split': args.split, 'max_windows': args.max_windows,
+              'batch_size': args.batch_size}
+
+  if predictor is None:
+    method, predict_batch, num_samples, nll_samples = 'Constant velocity', \
+        constant_velocity_batch, 1, 0
+    prefix = args.output or f'eval_cv_{args.split}'
+  else:
+    method = f'GoalNet ({predictor.model.scene}, {"TTST" if predictor.ttst else "no TTST"})'
+    predict_batch = model_batch_fn(predictor, args.seed, args.decode_chunk)
+    num_samples = args.num_samples
+    nll_samples = args.nll_samples
+    if nll_samples and predictor.bbox_variables is None:
+      tqdm.tqdm.write('no bbox module in the checkpoint: the KDE-NLL is skipped (constant box '
+                      'sizes make the 4-D KDE degenerate)')
+      nll_samples = 0
+    prefix = args.output or str(pathlib.Path(args.checkpoint) / f'eval_{args.split}')
+    settings.update(checkpoint=str(args.checkpoint), num_samples=num_samples,
+                    ttst=predictor.ttst, nll_samples=nll_samples, seed=args.seed,
+                    scale=predictor.scale)
+
+  data_dir = args.data_dir or (config.data.get('data_dir') if config else None)
+  if args.data_root or (name == 'synthetic' and not args.data_dir):
+    if predictor is not None and predictor.uses_scene:
+      raise EvaluationError('--data-root: annotations have no scenes; this model needs the '
+                            'TFDS records built with clips')
+    boxes = annotation_windows(name, args.data_root, args.split)
+    total_windows = len(boxes) if args.max_windows is None else min(len(boxes),
+                                                                     args.max_windows)
+    batches = window_batches(boxes[:total_windows], args.batch_size)
+    settings['source'] = args.data_root or 'synthetic generator'
+  else:
+    from goalnet_jax import input_pipeline
+    if data_dir is None or config is None:
+      raise EvaluationError(f'--data-root or --data-dir: needed to find the {name} windows')
+    scale = predictor.scale if predictor else float(config.data.scale)
+    try:
+      dataset = input_pipeline.create_dataset(
+          data_dir, name, args.split, batch_size=args.batch_size, scale=scale, train=False,
+          with_scene=bool(predictor and predictor.uses_scene))
+    except input_pipeline.DatasetNotFoundError as e:
+      raise EvaluationError(f'--data-dir: {e}') from None
+    batches = limit_windows(dataset, args.max_windows)
+    total_windows = None if args.max_windows is None else args.max_windows
+    settings['source'] = str(data_dir)
+  total = None if total_windows is None else math.ceil(total_windows / args.batch_size)
+  result = evaluate_batches(batches, predict_batch, num_samples=num_samples,
+                            ttst=not args.no_ttst, nll_samples=nll_samples, total=total)
+  write_results(prefix, method, result, settings)
+  return method, result, pathlib.Path(prefix)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  from data_prep import common as data_common
+  from goalnet_jax import checkpoints
+  args = parse_args(argv)
+  try:
+    method, result, prefix = run(args)
+  except (EvaluationError, checkpoints.CheckpointError, data_common.DatasetError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  print(markdown_table(method, result), end='')
+  print(f'{result["num_windows"]} windows; wrote {prefix}.json and {prefix}.md')
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

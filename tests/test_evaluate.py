@@ -1,0 +1,96 @@
+"""Evaluation: the constant-velocity reference numbers on JAAD, batch-size independence, CLI."""
+
+from __future__ import annotations
+
+import functools
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from goalnet_jax import baselines, evaluate
+from test_predict import make_workdir
+
+
+def test_cv_baseline_reproduces_reference_on_jaad_test(jaad_root, tmp_path, capsys):
+  prefix = tmp_path / 'cv'
+  code = evaluate.main(['--baseline', 'cv', '--dataset', 'jaad', '--data-root', str(jaad_root),
+                        '--split', 'test', '--batch-size', '1024', '--output', str(prefix)])
+  assert code == 0
+  result = json.loads((prefix.with_suffix('.json')).read_text())['metrics']
+  assert result['num_windows'] == 13624
+  got = [round(result[k]) for k in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse')]
+  assert got == [221, 841, 2270, 1569, 6149]  # SPEC §8
+  row = '| Constant velocity | 221 | 841 | 2270 | 1569 | 6149 | – |'
+  assert row in prefix.with_suffix('.md').read_text()
+  assert row in capsys.readouterr().out
+
+
+def test_constant_velocity_extrapolates_each_coordinate():
+  obs = jnp.asarray(np.arange(15, dtype=np.float32)[None, :, None] * [1.0, 2.0, 3.0, 5.0])
+  future = np.asarray(baselines.constant_velocity(obs + 100.0))
+  np.testing.assert_allclose(future[0, 0], 100.0 + 15 * np.array([1.0, 2.0, 3.0, 5.0]))
+  np.testing.assert_allclose(future[0, -1], 100.0 + 59 * np.array([1.0, 2.0, 3.0, 5.0]))
+
+
+@functools.partial(jax.jit, static_argnames=('num_samples', 'salt'))
+def _noisy_futures(boxes, index, num_samples, salt):
+  keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(salt), i))(index)
+  noise = jax.vmap(lambda k: jax.random.normal(k, (num_samples, 45, 4)))(keys) * 20.0
+  return baselines.constant_velocity(boxes[:, :15])[:, None] + noise
+
+
+def _noisy_cv(batch, num_samples, ttst, salt):
+  """K noisy constant-velocity futures; the noise of a window depends on its index only."""
+  del ttst
+  return _noisy_futures(jnp.asarray(batch['boxes'], jnp.float32),
+                        jnp.asarray(batch['index'], jnp.int32), num_samples, salt)
+
+
+def test_results_do_not_depend_on_batch_size():
+  from data_prep import synthetic
+  boxes = synthetic.load_windows('test').boxes[:12]
+  results = [evaluate.evaluate_batches(evaluate.window_batches(boxes, b), _noisy_cv,
+                                       num_samples=6, nll_samples=8)
+             for b in (4, 5)]
+  assert results[0]['num_windows'] == results[1]['num_windows'] == 12
+  for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse', 'kde_nll'):
+    np.testing.assert_allclose(results[0][key], results[1][key], rtol=1e-5, err_msg=key)
+  limited = evaluate.evaluate_batches(
+      evaluate.limit_windows(evaluate.window_batches(boxes, 4), 7), _noisy_cv, num_samples=6)
+  assert limited['num_windows'] == 7
+
+
+@pytest.fixture(scope='module')
+def workdir(tmp_path_factory):
+  return make_workdir(tmp_path_factory.mktemp('eval_workdir'))
+
+
+def test_model_evaluation_cli(workdir, tmp_path, capsys):
+  prefix = tmp_path / 'model'
+  # Batch 3 and K = 4 with TTST: the shapes test_predict compiles.
+  code = evaluate.main(['--checkpoint', str(workdir), '--dataset', 'synthetic', '--split',
+                        'test', '--max-windows', '5', '--batch-size', '3', '--num-samples',
+                        '4', '--nll-samples', '5', '--output', str(prefix)])
+  assert code == 0
+  saved = json.loads(prefix.with_suffix('.json').read_text())
+  result = saved['metrics']
+  assert result['num_windows'] == 5
+  for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse', 'kde_nll'):
+    assert np.isfinite(result[key]) and result[key] > 0, key
+  assert saved['settings']['ttst'] is True and saved['settings']['nll_samples'] == 5
+  table = prefix.with_suffix('.md').read_text()
+  assert table.startswith('| method | MSE 0.5s | MSE 1.0s | MSE 1.5s | C_MSE | CF_MSE | NLL |')
+  assert 'GoalNet (none, TTST)' in capsys.readouterr().out
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+  assert evaluate.main(['--split', 'test']) == 2
+  assert evaluate.main(['--baseline', 'cv', '--dataset', 'jaad']) == 2
+  assert evaluate.main(['--baseline', 'cv', '--dataset', 'jaad', '--data-root',
+                        str(tmp_path / 'missing')]) == 2
+  lines = capsys.readouterr().err.strip().splitlines()
+  assert len(lines) == 3 and all(line.startswith('error: ') for line in lines)
+  assert '--checkpoint' in lines[0] and '--data-root' in lines[1] and 'missing' in lines[2]
