@@ -25,6 +25,7 @@ is written, so an interrupted build leaves nothing that loads.
 from __future__ import annotations
 
 import abc
+import contextlib
 import itertools
 import pathlib
 from collections.abc import Callable, Iterator
@@ -32,6 +33,7 @@ from collections.abc import Callable, Iterator
 from etils import epath
 import numpy as np
 import tensorflow_datasets as tfds
+from tensorflow_datasets.core import example_serializer
 
 from data_prep import common, frames, jaad, pie, synthetic
 
@@ -49,6 +51,26 @@ _GOALNET_CITATION = r"""@article{fadillah2025goalnet,
   title={GoalNet: Goal Areas Oriented Pedestrian Trajectory Prediction},
   author={Fadillah, Amar and Lee, Ching-Lin and Wang, Zhi-Xuan and Lai, Kuan-Ting},
   journal={IEEE Access}, year={2025}}"""
+
+
+@contextlib.contextmanager
+def _deterministic_serialization():
+  """Serializes ``tf.train.Example`` protos with sorted feature maps while active.
+
+  The protobuf runtime writes map entries in an order that changes from one process to the
+  next, so without this the same input would give equal records but different shard bytes.
+  """
+  serializer = example_serializer.ExampleSerializer
+  original = serializer.serialize_example
+
+  def serialize_example(self, example):
+    return self.get_tf_example(example).SerializeToString(deterministic=True)
+
+  serializer.serialize_example = serialize_example
+  try:
+    yield
+  finally:
+    serializer.serialize_example = original
 
 
 def features() -> tfds.features.FeaturesDict:
@@ -108,6 +130,10 @@ class _WindowsBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     if not hasattr(self, '_windows'):
       self._windows = {split: self.load_windows(split) for split in ('train', 'val', 'test')}
     return self._windows
+
+  def _download_and_prepare(self, dl_manager, download_config=None):
+    with _deterministic_serialization():
+      return super()._download_and_prepare(dl_manager, download_config)
 
   def _split_generators(self, dl_manager):
     del dl_manager  # everything is local

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -42,8 +44,7 @@ def _build(data_dir, root, clips, **kwargs):
 
 
 def _files(path: pathlib.Path) -> dict[str, bytes]:
-  return {p.name: p.read_bytes() for p in sorted(path.iterdir())
-          if p.name != 'dataset_info.json'}  # which records the build time
+  return {p.name: p.read_bytes() for p in sorted(path.iterdir())}
 
 
 def test_jaad_records_hold_windows_and_scenes(small_jaad, tmp_path):
@@ -76,10 +77,13 @@ def test_same_input_same_records(small_jaad, tmp_path):
   assert _files(pathlib.Path(first)) == _files(pathlib.Path(second))
 
 
-def test_synthetic_build_is_reproducible_and_has_scenes(tmp_path):
-  paths = [build.build('synthetic', data_dir=tmp_path / d, size=2, scale=0.125,
-                       show_progress=False).data_path for d in 'ab']
-  assert _files(pathlib.Path(paths[0])) == _files(pathlib.Path(paths[1]))
+def test_synthetic_build_is_reproducible_across_processes(tmp_path):
+  args = ['synthetic', '--size', '2', '--scale', '0.125']
+  subprocess.run([sys.executable, '-m', 'data_prep.build', *args, '--data-dir',
+                  str(tmp_path / 'a')], check=True, capture_output=True)
+  assert build.main([*args, '--data-dir', str(tmp_path / 'b')]) == 0
+  a, b = (builders.version_dir(tmp_path / d, 'synthetic') for d in 'ab')
+  assert _files(a) == _files(b)
   source = tfds.data_source('synthetic', split='val', data_dir=str(tmp_path / 'a'),
                             download=False)
   windows = synthetic.load_windows('val', size=2)
