@@ -20,8 +20,11 @@ NORMS = ('none', 'batch', 'group', 'layer')
 ACTIVATIONS = ('relu', 'leaky_relu', 'prelu', 'silu', 'gelu')
 DOWNSAMPLES = ('conv', 'max', 'avg')
 
-# Official init: truncated normal (std 0.02) weights, zero biases.
-kernel_init = nn.initializers.truncated_normal(stddev=0.02)
+# Official init: truncated normal weights with std 0.02, zero biases. JAX's ``stddev`` is that of
+# the normal before truncation at ±2 of it; dividing by the truncated/untruncated std ratio
+# (0.8796) makes the weights' std 0.02.
+TRUNCATED_STD_RATIO = 0.87962566103423978
+kernel_init = nn.initializers.truncated_normal(stddev=0.02 / TRUNCATED_STD_RATIO)
 bias_init = nn.initializers.zeros
 
 LN2D_EPS = 1e-6  # LayerNorm over the channels of each pixel ("LN2d").
