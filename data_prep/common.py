@@ -163,18 +163,13 @@ def parse_cvat_tracks(
     raise DatasetError(f'{path}: annotation file not found')
   width = height = None
   tracks: dict[str, tuple[list[int], list[list[float]]]] = {}
-  root = None
   try:
-    for event, elem in ET.iterparse(path, events=('start', 'end')):
-      if event == 'start':
-        if root is None:
-          root = elem
-        continue
+    for _, elem in ET.iterparse(path, events=('end',)):
       if elem.tag == 'original_size':
         width, height = elem.findtext('width'), elem.findtext('height')
       elif elem.tag == 'track':
         _add_track(elem, path, tracks, keep_label, keep_id, drop_outside)
-        root.remove(elem)  # why: keeps the in-memory tree to the current track only
+        elem.clear()  # keeps the in-memory tree to about one track
   except ET.ParseError as err:
     line, column = err.position
     raise DatasetError(f'{path}:{line}:{column}: malformed XML ({err.msg})') from None
