@@ -131,6 +131,14 @@ class _WindowsBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
       self._windows = {split: self.load_windows(split) for split in ('train', 'val', 'test')}
     return self._windows
 
+  # TFDS prints "Downloading and preparing ..." and "... downloaded and prepared"; nothing is
+  # downloaded here, and data_prep.build reports where the records went.
+  def _log_download_bytes(self) -> None:
+    return
+
+  def _log_download_done(self) -> None:
+    return
+
   def _download_and_prepare(self, dl_manager, download_config=None):
     with _deterministic_serialization():
       return super()._download_and_prepare(dl_manager, download_config)
