@@ -71,7 +71,7 @@ def _video(rng: np.random.Generator, video_id: str) -> Video:
     speed = rng.uniform(0.9, 1.7) / FPS
     side = rng.choice([-1.0, 1.0])
     if rng.uniform() < 0.4:  # crosses the road on the zebra, from one sidewalk to the other
-      x0, z0 = side * (road_half + rng.uniform(0.2, 1.5)), crossing_z + rng.uniform(0.5, 3.5)
+      x0, z0 = side * (road_half + rng.uniform(0.2, 1.5)), crossing_z + rng.uniform(0.5, 2.5)
       vx, vz = -side * speed, 0.0
     else:  # walks along a sidewalk, towards or away from the camera
       x0 = side * (road_half + rng.uniform(0.5, sidewalk - 0.5))
