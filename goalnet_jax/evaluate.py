@@ -171,18 +171,21 @@ def constant_velocity_batch(batch: Batch, num_samples: int, ttst: bool, salt: in
   return baselines.constant_velocity(obs)[:, None]
 
 
-def model_batch_fn(predictor, seed: int, decode_chunk: int = 20) -> PredictBatch:
-  """``PredictBatch`` of a ``predict.Predictor``.
+def window_keys(seed: int, salt: int, index: jax.Array) -> jax.Array:
+  """(N,) sampling keys fold_in(fold_in(key(seed), salt), record index) of (N,) indices."""
+  base = jax.random.fold_in(jax.random.key(seed), salt)
+  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(index, jnp.int32))
 
-  Window keys are fold_in(fold_in(key(seed), salt), record index). Draws of more than
-  ``decode_chunk`` futures are decoded ``gcd(K, decode_chunk)`` goals per call.
+
+def model_batch_fn(predictor, seed: int, decode_chunk: int = 20) -> PredictBatch:
+  """``PredictBatch`` of a ``predict.Predictor`` with ``window_keys`` (salt 0: best-of-K draws,
+  1: NLL draws). Draws of more than ``decode_chunk`` futures are decoded
+  ``gcd(K, decode_chunk)`` goals per call.
   """
-  base = jax.random.key(seed)
-  keys_of = jax.jit(jax.vmap(lambda salt, i: jax.random.fold_in(jax.random.fold_in(base, salt),
-                                                                 i), in_axes=(None, 0)))
+  keys_of = jax.jit(window_keys, static_argnums=(0, 1))
 
   def predict_batch(batch: Batch, num_samples: int, ttst: bool, salt: int) -> np.ndarray:
-    keys = keys_of(salt, jnp.asarray(batch['index'], jnp.int32))
+    keys = keys_of(seed, salt, batch['index'])
     scenes = batch.get('scene') if predictor.uses_scene else None
     if predictor.uses_scene and scenes is None:
       raise EvaluationError('the model uses the scene but the batches have none '
