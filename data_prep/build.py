@@ -71,7 +71,8 @@ def build(name: str, *, data_dir: str | pathlib.Path, root: str | pathlib.Path |
 
 
 def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+  parser = argparse.ArgumentParser(prog='python -m data_prep.build',
+                                   description=__doc__.split('\n')[0])
   parser.add_argument('name', choices=sorted(builders.BUILDERS))
   parser.add_argument('--root', help='annotations root (jaad, pie)')
   parser.add_argument('--clips', help='clips or extracted-frame folders (see data_prep.frames)')
