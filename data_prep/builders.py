@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import abc
 import contextlib
-import itertools
 import pathlib
 from collections.abc import Callable, Iterator
 
@@ -102,6 +101,7 @@ class _WindowsBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     if not scale > 0:
       raise common.DatasetError(f'scale must be positive, got {scale}')
     self._scale = float(scale)
+    self._windows: dict[str, common.Windows] | None = None
     # Called with the number of examples written after each video, if set.
     self.progress: Callable[[int], None] | None = None
     super().__init__(**kwargs)
@@ -127,7 +127,7 @@ class _WindowsBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
 
   def split_windows(self) -> dict[str, common.Windows]:
     """Every split's windows (parsed once per builder)."""
-    if not hasattr(self, '_windows'):
+    if self._windows is None:
       self._windows = {split: self.load_windows(split) for split in ('train', 'val', 'test')}
     return self._windows
 
@@ -151,11 +151,11 @@ class _WindowsBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     return {split: self._generate_examples(w) for split, w in windows.items()}
 
   def _generate_examples(self, windows: common.Windows) -> Iterator[tuple[int, dict]]:
+    # Windows come grouped by video: each video's frames are read in one sequential pass.
     keys = list(zip(windows.set_ids, windows.video_ids))
-    start = 0
-    for _, group in itertools.groupby(range(len(windows)), key=keys.__getitem__):
-      rows = np.arange(start, start + len(list(group)))
-      start = rows[-1] + 1
+    starts = [i for i in range(len(keys)) if i == 0 or keys[i] != keys[i - 1]]
+    for start, stop in zip(starts, starts[1:] + [len(keys)]):
+      rows = np.arange(start, stop)
       scenes = self._scene_jpegs(windows, rows) if self._with_scene() else {}
       for i in rows:
         frame = int(windows.scene_frames[i])
