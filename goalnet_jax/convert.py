@@ -9,7 +9,7 @@ these groups converts, but a group converts whole. torchvision's own ConvNeXt-T 
 ``from_official(state_dict)`` returns ``{'model': {'params': {...}} or None, 'bbox':
 {'params': {...}} or None}`` where ``model`` holds the ``GoalNet`` submodules found (``trunk``,
 ``head``, ``encoder``, ``goal_decoder``, ``traj_decoder``) and ``bbox`` the ``BBoxWH`` params.
-``to_official`` inverts it. CLI::
+``to_official`` inverts it; ``load_trunk`` gives the ImageNet trunk for training. CLI::
 
   python -m goalnet_jax.convert SRC DST   # SRC .npz/.safetensors/.pt/.pth -> Orbax checkpoint
 """
@@ -336,6 +336,20 @@ def load_checkpoint(path: str | pathlib.Path) -> dict[str, Tree]:
   entries only)."""
   import orbax.checkpoint as ocp
   return ocp.StandardCheckpointer().restore(pathlib.Path(path).resolve())
+
+
+def load_trunk(path: str | pathlib.Path) -> Tree:
+  """ConvNeXt-T trunk params (``params['trunk']`` of ``GoalNet``) from a checkpoint directory
+  written by this module or from a state-dict file (official or torchvision layout)."""
+  path = pathlib.Path(path)
+  if path.is_dir():
+    model = load_checkpoint(path).get('model')
+  else:
+    model = from_official(read_state_dict(path))['model']
+  trunk = (model or {}).get('params', {}).get('trunk')
+  if trunk is None:
+    raise ConversionError(f'{path}: holds no ConvNeXt-T trunk weights')
+  return trunk
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -196,7 +196,10 @@ class ConvNeXtBlock(nn.Module):
 
 
 class ConvNeXtTiny(nn.Module):
-  """ConvNeXt-T trunk (torchvision layout): ``(N, H, W, 3)`` normalised -> ``(N, H/32, W/32, 768)``."""
+  """ConvNeXt-T trunk (torchvision layout).
+
+  ``(N, H, W, 3)`` ImageNet-normalised image -> ``(N, H/32, W/32, 768)`` features.
+  """
   depths: Sequence[int] = CONVNEXT_DEPTHS
   widths: Sequence[int] = CONVNEXT_WIDTHS
   dtype: Any = jnp.float32
