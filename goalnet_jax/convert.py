@@ -361,7 +361,13 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('dst', help='checkpoint directory to create')
   args = parser.parse_args(argv)
   try:
-    converted = from_official(read_state_dict(args.src))
+    state_dict = read_state_dict(args.src)
+    try:
+      converted = from_official(state_dict)
+    except ConversionError as error:
+      raise ConversionError(f'{args.src}: {error}') from error
+    if all(value is None for value in converted.values()):
+      raise ConversionError(f'{args.src}: holds no GoalNet or ConvNeXt-T weights')
     destination = save_checkpoint(converted, args.dst)
   except ConversionError as error:
     print(f'error: {error}', file=sys.stderr)

@@ -211,3 +211,10 @@ def test_cli_reports_a_bad_file(tmp_path, capsys):
   assert convert.main([str(source), str(tmp_path / 'out')]) == 2
   assert 'broken.safetensors: cannot read' in capsys.readouterr().err
   assert not (tmp_path / 'out').exists()
+
+
+def test_cli_names_the_file_with_wrong_keys(tmp_path, capsys):
+  source = tmp_path / 'other.npz'
+  np.savez(source, **{'classifier.weight': np.zeros(3)})
+  assert convert.main([str(source), str(tmp_path / 'out')]) == 2
+  assert 'other.npz: unexpected keys: classifier.weight' in capsys.readouterr().err
