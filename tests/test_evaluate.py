@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -94,3 +95,21 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
   lines = capsys.readouterr().err.strip().splitlines()
   assert len(lines) == 3 and all(line.startswith('error: ') for line in lines)
   assert '--checkpoint' in lines[0] and '--data-root' in lines[1] and 'missing' in lines[2]
+
+
+def test_records_and_annotations_agree(tmp_path):
+  from data_prep import build, synthetic
+  build.build('synthetic', data_dir=tmp_path / 'tfds', size=2, scale=1 / 16,
+              show_progress=False)
+  prefix = tmp_path / 'records'
+  config = pathlib.Path(__file__).resolve().parents[1] / 'configs' / 'demo.py'
+  code = evaluate.main(['--baseline', 'cv', '--config', str(config), '--data-dir',
+                        str(tmp_path / 'tfds'), '--batch-size', '16', '--output', str(prefix)])
+  assert code == 0
+  from_records = json.loads(prefix.with_suffix('.json').read_text())['metrics']
+  boxes = synthetic.load_windows('test', size=2).boxes
+  direct = evaluate.evaluate_batches(evaluate.window_batches(boxes, 7),
+                                     evaluate.constant_velocity_batch, num_samples=1)
+  assert from_records['num_windows'] == direct['num_windows'] == len(boxes)
+  for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse'):
+    np.testing.assert_allclose(from_records[key], direct[key], rtol=1e-5, err_msg=key)
