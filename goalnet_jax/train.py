@@ -158,8 +158,9 @@ def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransform
 
 def make_plateau(config: ml_collections.ConfigDict) -> optax.GradientTransformationExtraArgs:
   """ReduceLROnPlateau as PyTorch's (mode min, relative threshold), stepped once per epoch."""
+  # PyTorch reduces when more than `patience` epochs did not improve, optax when `patience` did.
   return optax.contrib.reduce_on_plateau(
-      factor=config.train.plateau_factor, patience=config.train.plateau_patience,
+      factor=config.train.plateau_factor, patience=config.train.plateau_patience + 1,
       rtol=config.train.plateau_rtol, atol=0.0,
       min_scale=config.train.plateau_min_lr / config.train.learning_rate)
 
@@ -194,9 +195,20 @@ def load_trunk_weights(config: ml_collections.ConfigDict, params: Any) -> Any:
 def create_train_state(config: ml_collections.ConfigDict, model, mesh) -> TrainState:
   """Initial state from ``config.seed``, replicated over ``mesh``."""
   height, width = canvas_size(config)
-  with_scene = config.model.scene != 'none'
-  tx = make_optimizer(config)
-  plateau = make_plateau(config)
+  init = _jitted_init(model, height, width, config.model.scene != 'none', mesh)
+  params, model_state, rng = init(jax.random.PRNGKey(config.seed))
+  params = parallel.replicate(load_trunk_weights(config, params), mesh)
+  tx, plateau = make_optimizer(config), make_plateau(config)
+  opt_state, plateau_state = jax.jit(
+      lambda p: (tx.init(p), plateau.init(p)), out_shardings=parallel.replicated(mesh))(params)
+  return TrainState(step=parallel.replicate(jnp.zeros((), jnp.int32), mesh), params=params,
+                    model_state=model_state, opt_state=opt_state, plateau_state=plateau_state,
+                    rng=rng)
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_init(model, height: int, width: int, with_scene: bool, mesh):
+  """Jitted rng -> (params, other collections, state rng); cached (compiling it is slow)."""
 
   def init(rng):
     init_rng, state_rng = jax.random.split(rng)
@@ -208,14 +220,7 @@ def create_train_state(config: ml_collections.ConfigDict, model, mesh) -> TrainS
     model_state = {k: v for k, v in variables.items() if k != 'params'}
     return params, model_state, state_rng
 
-  params, model_state, rng = jax.jit(init, out_shardings=parallel.replicated(mesh))(
-      jax.random.PRNGKey(config.seed))
-  params = parallel.replicate(load_trunk_weights(config, params), mesh)
-  opt_state, plateau_state = jax.jit(
-      lambda p: (tx.init(p), plateau.init(p)), out_shardings=parallel.replicated(mesh))(params)
-  return TrainState(step=parallel.replicate(jnp.zeros((), jnp.int32), mesh), params=params,
-                    model_state=model_state, opt_state=opt_state, plateau_state=plateau_state,
-                    rng=rng)
+  return jax.jit(init, out_shardings=parallel.replicated(mesh))
 
 
 # --------------------------------------------------------------------------------- the steps
@@ -261,7 +266,7 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], *, model,
   new_state = state.replace(step=state.step + 1, params=params,
                             model_state=flax.core.unfreeze(new_model_state),
                             opt_state=opt_state, rng=rng)
-  return new_state, {'loss': loss, 'grad_norm': optax.global_norm(grads)}
+  return new_state, {'loss': loss, 'grad_norm': optax.tree.norm(grads)}
 
 
 def _deterministic_decode(module, obs_maps, goal_map, scene, *, height: int, width: int,
@@ -310,19 +315,27 @@ def eval_step(state: TrainState, batch: dict[str, jax.Array], *, model,
 
 def make_train_step(model, config: ml_collections.ConfigDict, mesh
                     ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
-  """``train_step`` jitted with a replicated state and a data-sharded batch."""
-  replicated = parallel.replicated(mesh)
-  return jax.jit(functools.partial(train_step, model=model, config=config),
-                 in_shardings=(replicated, parallel.batch_sharded(mesh)),
-                 out_shardings=(replicated, replicated), donate_argnums=0)
+  """``train_step`` jitted with a replicated state and a data-sharded batch.
+
+  Cached on (model, config, mesh), so that restarting training in the same process (resuming,
+  a notebook) does not compile again.
+  """
+  return _jitted(train_step, model, ml_collections.FrozenConfigDict(config), mesh, True)
 
 
 def make_eval_step(model, config: ml_collections.ConfigDict, mesh
                    ) -> Callable[[TrainState, dict], dict]:
+  """``eval_step`` jitted like ``make_train_step``."""
+  return _jitted(eval_step, model, ml_collections.FrozenConfigDict(config), mesh, False)
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted(fn, model, config: ml_collections.FrozenConfigDict, mesh, returns_state: bool):
   replicated = parallel.replicated(mesh)
-  return jax.jit(functools.partial(eval_step, model=model, config=config),
+  return jax.jit(functools.partial(fn, model=model, config=config),
                  in_shardings=(replicated, parallel.batch_sharded(mesh)),
-                 out_shardings=replicated)
+                 out_shardings=(replicated, replicated) if returns_state else replicated,
+                 donate_argnums=0 if returns_state else ())
 
 
 # -------------------------------------------------------------------------------------- data
@@ -509,13 +522,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         raise TrainingError(f'split {config.data.train_split!r} of {config.data.name!r} has '
                             f'fewer windows than one batch ({config.train.batch_size})')
       last_metrics = evaluate(state, eval_fn, config, mesh)
-      state = step_plateau(config, state, last_metrics['val_loss'])
+      epoch_done = not out_of_steps()
+      if epoch_done:
+        # Only whole epochs step the plateau: stopping at num_train_steps and resuming later
+        # then trains exactly like one uninterrupted run.
+        state = step_plateau(config, state, last_metrics['val_loss'])
       last_metrics['lr'] = current_learning_rate(config, state)
       writer.write(step, {'epoch': epoch, **last_metrics})
       if jax.process_index() == 0:
         tqdm.write(f'epoch {epoch + 1}: ' + ', '.join(
             f'{k} {v:.4g}' for k, v in last_metrics.items()))
-      if not out_of_steps():
+      if epoch_done:
         epoch, position = epoch + 1, 0
       if step not in best.all_steps():
         checkpoints.save(best, step, 'variables', model_variables(state),

@@ -1,0 +1,183 @@
+"""Training: loss goes down, exact resume, non-finite stop, config errors, plateau, frozen trunk.
+
+All GoalNet tests share one small configuration (canvas 32x32, batch 4) so that the train and
+eval steps compile once per session (``train.make_train_step`` caches on the config).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from configs import demo
+from goalnet_jax import checkpoints
+from goalnet_jax import parallel
+from goalnet_jax import train
+from goalnet_jax import train_bbox
+from tests.conftest import REPO_ROOT
+
+
+@pytest.fixture(scope='session')
+def data_dir(tmp_path_factory):
+  from data_prep import build
+  path = tmp_path_factory.mktemp('tfds')
+  build.build('synthetic', data_dir=path, scale=1 / 16, show_progress=False)
+  return path
+
+
+def small_config(data_dir):
+  """The demo at scale 1/64 (32x32 canvas); trains on the 90-window test split (22 steps)."""
+  config = demo.get_config()
+  config.stage = 'goalnet'
+  config.data.data_dir = str(data_dir)
+  config.data.build_if_missing = False
+  config.data.scale = 1 / 64
+  config.data.train_split = 'test'
+  config.data.max_eval_examples = 16
+  config.train.batch_size = 4
+  config.train.eval_batch_size = 8
+  config.train.warmup_steps = 2
+  config.train.num_epochs = 2
+  config.train.log_every = 1
+  config.train.checkpoint_every = 5
+  return config
+
+
+def _params(workdir):
+  _, variables, _ = checkpoints.load_for_inference(workdir / checkpoints.PERIODIC_DIR)
+  return variables['params']
+
+
+def test_a_few_steps_lower_the_loss(data_dir):
+  config = small_config(data_dir)
+  mesh = parallel.make_mesh()
+  model = checkpoints.model_from_config(config)
+  state = train.create_train_state(config, model, mesh)
+  step = train.make_train_step(model, config, mesh)
+  batch = parallel.global_batch(next(iter(train.train_batches(config, 0))), mesh,
+                                train.batch_keys(config, train=True))
+  losses = []
+  for _ in range(8):
+    state, metrics = step(state, batch)
+    losses.append(float(metrics['loss']))
+  assert np.isfinite(losses).all()
+  assert losses[-1] < losses[0] - 0.05, losses
+
+
+class _Interrupted(Exception):
+  pass
+
+
+def _interrupt_after(monkeypatch, num_batches):
+  """Makes training raise after ``num_batches`` batches, like a killed run."""
+  original = train.train_batches
+  seen = [0]
+
+  def batches(config, epoch):
+    for batch in original(config, epoch):
+      if seen[0] == num_batches:
+        raise _Interrupted
+      seen[0] += 1
+      yield batch
+
+  monkeypatch.setattr(train, 'train_batches', batches)
+
+
+def test_resume_continues_exactly(data_dir, tmp_path, monkeypatch):
+  config = small_config(data_dir)
+  full = train.train_and_evaluate(config, tmp_path / 'full')
+  with monkeypatch.context() as m:
+    # Step 28 is in epoch 2; the last checkpoint (step 25) is after the first plateau step.
+    _interrupt_after(m, 28)
+    with pytest.raises(_Interrupted):
+      train.train_and_evaluate(config, tmp_path / 'resumed')
+  resumed = train.train_and_evaluate(config, tmp_path / 'resumed')
+  jax.tree.map(np.testing.assert_array_equal, _params(tmp_path / 'full'),
+               _params(tmp_path / 'resumed'))
+  assert resumed == full
+  lines = [json.loads(l) for l in (tmp_path / 'full' / 'metrics.jsonl').read_text().splitlines()]
+  validations = [l for l in lines if 'cmse' in l]
+  assert [v['epoch'] for v in validations] == [0, 1]
+  assert all(np.isfinite(v['cmse']) and v['cmse'] > 0 for v in validations)
+  # Best-by-C_MSE variables and the config are what inference loads.
+  loaded_config, variables, bbox = checkpoints.load_for_inference(tmp_path / 'full')
+  assert loaded_config.data.scale == config.data.scale and bbox is None
+  assert set(variables['params']) == {'encoder', 'goal_decoder', 'traj_decoder'}
+
+
+def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
+  config = small_config(data_dir)
+  original = train.train_batches
+
+  def batches(config, epoch):
+    for i, batch in enumerate(original(config, epoch)):
+      if i == 7:
+        batch = {**batch, 'centers': np.full_like(batch['centers'], np.nan)}
+      yield batch
+
+  monkeypatch.setattr(train, 'train_batches', batches)
+  with pytest.raises(train.TrainingError, match='non-finite training loss'):
+    train.train_and_evaluate(config, tmp_path)
+  params = _params(tmp_path)
+  assert all(np.isfinite(p).all() for p in jax.tree.leaves(params))
+  with checkpoints.manager(tmp_path / checkpoints.PERIODIC_DIR, max_to_keep=None) as mngr:
+    assert mngr.latest_step() == 5
+
+
+def test_config_typo_is_an_error_naming_the_key():
+  result = subprocess.run(
+      [sys.executable, '-m', 'goalnet_jax.train', '--config.train.bach_size=3'],
+      cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+  assert result.returncode != 0
+  assert 'bach_size' in result.stderr
+
+
+def test_plateau_reduces_lr_after_patience(data_dir):
+  config = small_config(data_dir)
+  config.train.plateau_patience = 2
+  params = {'encoder': {'w': jnp.zeros(3)}}
+  state = train.TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state={},
+                           opt_state=None, plateau_state=train.make_plateau(config).init(params),
+                           rng=jax.random.PRNGKey(0))
+  scales = []
+  # As PyTorch's ReduceLROnPlateau: reduce once more than `patience` epochs did not improve.
+  for val_loss in (5.0, 4.0, 4.0, 4.0, 4.0, 4.0, 4.0, 4.0):
+    state = train.step_plateau(config, state, val_loss)
+    scales.append(float(state.plateau_state.scale))
+  np.testing.assert_allclose(scales, [1, 1, 1, 1, 0.2, 0.2, 0.2, 0.2 * 0.2], rtol=1e-6)
+
+
+def test_frozen_trunk_has_no_optimizer_state(data_dir):
+  config = small_config(data_dir)
+  config.train.grad_accum_steps = 2
+  params = {'trunk': {'kernel': jnp.ones((7, 7))}, 'encoder': {'kernel': jnp.ones((3,))}}
+  tx = train.make_optimizer(config)
+  state = tx.init(params)
+  assert not any(leaf.shape == (7, 7) for leaf in jax.tree.leaves(state))
+  grads = jax.tree.map(jnp.ones_like, params)
+  for _ in range(2):  # accumulated: the update comes on the second step
+    updates, state = tx.update(grads, state, params)
+  assert not jnp.any(updates['trunk']['kernel'])
+  assert jnp.all(updates['encoder']['kernel'] != 0)
+
+
+def test_bbox_stage_trains_with_early_dropout(data_dir, tmp_path):
+  config = small_config(data_dir)
+  config.data.train_split = 'train'
+  config.bbox.num_epochs = 6
+  config.bbox.dropout_epochs = 4
+  config.bbox.eval_every = 1
+  assert [train_bbox.dropout_rate(config, e) for e in (0, 2, 4, 5)] == pytest.approx(
+      [config.bbox.dropout_p0, config.bbox.dropout_p0 / 2, 0.0, 0.0])
+  best = train_bbox.train_and_evaluate(config, tmp_path)
+  lines = [json.loads(l) for l in (tmp_path / 'metrics.jsonl').read_text().splitlines()]
+  assert len(lines) == 6 and lines[-1]['val_loss'] < lines[0]['val_loss']
+  assert best['bbox_val_loss'] == min(l['val_loss'] for l in lines)
+  assert (tmp_path / checkpoints.BBOX_DIR).is_dir()
