@@ -91,7 +91,8 @@ ABLATIONS = [
 ]
 
 
-@pytest.mark.parametrize('fields', ABLATIONS, ids=lambda f: '-'.join(map(str, f.values())))
+@pytest.mark.parametrize('fields', ABLATIONS,
+                         ids=lambda f: ','.join(f'{k}={v}' for k, v in f.items()))
 def test_ablation_builds_and_runs(fields):
   model = models.GoalNet(**{'scene': 'none', **fields})
   variables, goal_logits, traj_logits = init_and_apply(model, with_scene=model.scene != 'none')
