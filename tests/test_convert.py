@@ -1,6 +1,7 @@
 """Official weight conversion, and equivalence with the authors' modules on their tensors."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import safetensors.numpy
@@ -218,3 +219,15 @@ def test_cli_names_the_file_with_wrong_keys(tmp_path, capsys):
   np.savez(source, **{'classifier.weight': np.zeros(3)})
   assert convert.main([str(source), str(tmp_path / 'out')]) == 2
   assert 'other.npz: unexpected keys: classifier.weight' in capsys.readouterr().err
+
+
+def test_bbox_module_is_exact_in_float64(official_reference):
+  """In float64 the bbox module matches the float64 reference to rounding: its scaled float32
+  tolerance above is float32 rounding, not an approximation in the port."""
+  with jax.enable_x64(True):
+    converted = convert.from_official(weights_of(official_reference, 'bbox_wh.'),
+                                      dtype=np.float64)
+    out = models.BBoxWH(dtype=jnp.float64).apply(converted['bbox'],
+                                                 official_reference['io.bbox_in'])
+    assert out.dtype == jnp.float64
+    np.testing.assert_allclose(out, official_reference['io.bbox_out'], rtol=1e-10)
