@@ -273,7 +273,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
   """Evaluates as the flags say; returns (method name, metrics, output prefix)."""
-  from goalnet_jax import checkpoints, predict
+  from goalnet_jax import predict
   if (args.checkpoint is None) == (args.baseline is None):
     raise EvaluationError('pass exactly one of --checkpoint and --baseline')
   for flag in ('num_samples', 'batch_size'):
@@ -323,14 +323,15 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     settings['source'] = args.data_root or 'synthetic generator'
   else:
     from goalnet_jax import input_pipeline
-    if data_dir is None or config is None:
+    if data_dir is None:
       raise EvaluationError(f'--data-root or --data-dir: needed to find the {name} windows')
-    scale = predictor.scale if predictor else float(config.data.scale)
+    # The baseline reads only the boxes, which do not depend on the scale.
+    scale = predictor.scale if predictor else float(config.data.scale if config else 1.0)
     try:
       dataset = input_pipeline.create_dataset(
           data_dir, name, args.split, batch_size=args.batch_size, scale=scale, train=False,
           with_scene=bool(predictor and predictor.uses_scene))
-    except input_pipeline.DatasetNotFoundError as e:
+    except (input_pipeline.DatasetNotFoundError, ValueError) as e:
       raise EvaluationError(f'--data-dir: {e}') from None
     batches = limit_windows(dataset, args.max_windows)
     total_windows = None if args.max_windows is None else args.max_windows
