@@ -22,6 +22,9 @@ Input JSON::
                                                  # when the model uses the scene (relative
                                                  # paths are relative to the input file)
 
+Other keys are ignored (``goalnet_jax.visualize`` reads an optional ``"future"``: 45 ground-truth
+boxes per track).
+
 Output JSON: ``{"image_size", "num_samples", "ttst", "predictions": [{"id", "goals" (K, 2),
 "centers" (K, 45, 2), "boxes" (K, 45, 4)}]}`` in original pixels; ``goals[0]`` is the
 soft-argmax goal under TTST.
