@@ -5,7 +5,8 @@ result, so that a misspelt ``--config.key=value`` override is an error naming th
 
 Keys:
   seed: PRNG seed of parameter init, data order and augmentation.
-  stage: 'goalnet' trains the heatmap model, 'bbox' the width/height module (SPEC §5).
+  stage: 'goalnet' trains the heatmap model, 'bbox' the width/height module (SPEC §5), 'all'
+    both, one after the other.
   data.name / data.data_dir: TFDS dataset ('jaad', 'pie', 'synthetic') and its data_dir.
   data.scale: resize factor s; data.image_size: original (height, width) of the frames.
   data.hflip / data.rotate90: training augmentation; data.num_workers: grain worker processes.
@@ -34,7 +35,7 @@ def get_config() -> ml_collections.ConfigDict:
   """The authors' JAAD settings (scale 0.25, scene features, Adam 1e-4, batch 8)."""
   config = ml_collections.ConfigDict()
   config.seed = 0
-  config.stage = 'goalnet'
+  config.stage = 'all'
 
   config.data = ml_collections.ConfigDict()
   config.data.name = 'jaad'

@@ -1,4 +1,4 @@
-"""JAAD, trajectory only at scale 1/16: a useful model in at most ~2 hours on 2 CPU cores.
+"""JAAD, trajectory only at scale 1/16: one epoch (2,123 steps of 8) in about 1-2 h on 2 CPU cores.
 
 Compared with the authors' recipe: no scene (the ConvNeXt trunk dominates CPU cost), real
 batches of 8 instead of accumulation, Adam 1e-3 with warm-up and clipping, final 1x1 biases
@@ -25,12 +25,11 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.learning_rate = 1e-3
   config.train.warmup_steps = 200
   config.train.grad_clip_norm = 1.0
-  config.train.num_epochs = 4
-  config.train.plateau_patience = 1
+  config.train.num_epochs = 1
   config.train.log_every = 20
   config.train.checkpoint_every = 500
   config.train.eval_batch_size = 32
-  config.bbox.num_epochs = 1000
-  config.bbox.dropout_epochs = 125
+  config.bbox.num_epochs = 500
+  config.bbox.dropout_epochs = 60
   config.lock()
   return config

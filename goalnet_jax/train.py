@@ -1,8 +1,9 @@
 """Training and validation of GoalNet (SPEC §5), data parallel over all devices and processes.
 
 ``python -m goalnet_jax.train`` with no arguments builds the synthetic dataset if needed,
-trains the demo configuration (``configs/demo.py``) and its bbox module, and prints where the
-checkpoints and metrics are. ``train_and_evaluate(config, workdir)`` is the library entry.
+trains the demo configuration (``configs/demo.py``) and its bbox module (``config.stage``),
+validates every epoch (loss, C_MSE, CF_MSE next to the constant-velocity baseline) and prints
+where the checkpoints and metrics are. ``train_and_evaluate(config, workdir)`` is the library entry.
 
 Per step (one jitted pure function): heatmaps rendered on device from the batch's centres
 (15 observed distance maps, the teacher-forced goal's distance map, 45 Gaussian targets),
@@ -34,7 +35,6 @@ import flax
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 import optax
 from tqdm import tqdm
 
@@ -599,6 +599,8 @@ def main(argv: list[str]) -> int:
                  checkpoints.METRICS_FILE, checkpoints.CONFIG_FILE):
       if (workdir / name).exists():
         print(f'  {name}: {(workdir / name).absolute()}')
+    print('test-split scores (Table 2 metrics, best of 20 with TTST): python -m '
+          f'goalnet_jax.evaluate --checkpoint {workdir}')
   return 0
 
 
