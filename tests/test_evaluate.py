@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from goalnet_jax import baselines, evaluate
-from test_predict import make_workdir
+from helpers import make_workdir
 
 
 def test_cv_baseline_reproduces_reference_on_jaad_test(jaad_root, tmp_path, capsys):

@@ -13,6 +13,8 @@ import pytest
 
 from goalnet_jax import layers, models
 
+from helpers import random_variables
+
 H, W = 64, 96  # the reference canvas
 N = 2
 
@@ -52,19 +54,6 @@ def test_feature_module_and_bbox_parameter_counts(goalnet_shapes):
 
 def test_submodule_names(goalnet_shapes):
   assert set(goalnet_shapes) == {'trunk', 'head', 'encoder', 'goal_decoder', 'traj_decoder'}
-
-
-def random_variables(model, *args, seed=0):
-  """Variables of ``model.init(key, *args)`` with N(0, 0.02) params and unit batch statistics."""
-  shapes = jax.eval_shape(model.init, jax.random.key(0), *args)
-  rng = np.random.default_rng(seed)
-
-  def fill(path, leaf):
-    if path[0].key == 'params':
-      return jnp.asarray(rng.normal(0.0, 0.02, leaf.shape), leaf.dtype)
-    return jnp.full(leaf.shape, 1.0 if path[-1].key == 'var' else 0.0, leaf.dtype)
-
-  return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
 def init_and_apply(model, with_scene):

@@ -7,52 +7,16 @@ import pathlib
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import pytest
 
-from goalnet_jax import checkpoints, geometry, models, predict
+from goalnet_jax import predict
 
-IMAGE_SIZE = (1080, 1920)
-SCALE = 0.05  # 54x96 -> canvas 64x96
-CANVAS = geometry.padded_size(*IMAGE_SIZE, SCALE)
+import helpers
 
-
-def random_variables(module, *args) -> dict:
-  """Variables of ``module.init(*args)`` filled with random values, without compiling init.
-
-  Kernels ~ N(0, 0.02) (numpy: no per-shape compilation), norm scales 1, biases 0.
-  """
-  rng = np.random.default_rng(0)
-
-  def fill(path, leaf):
-    name = str(path[-1].key)
-    if name in ('scale', 'bias'):
-      return np.full(leaf.shape, 1.0 if name == 'scale' else 0.0, leaf.dtype)
-    return (0.02 * rng.standard_normal(leaf.shape)).astype(leaf.dtype)
-
-  shapes = jax.eval_shape(module.init, jax.random.key(0), *args)
-  return jax.tree_util.tree_map_with_path(fill, shapes)
-
-
-def make_workdir(path: pathlib.Path, *, with_bbox: bool = True) -> pathlib.Path:
-  """A training workdir holding a random trajectory-only model (and bbox module)."""
-  config = ml_collections.ConfigDict({
-      'data': {'name': 'jaad', 'scale': SCALE, 'image_size': list(IMAGE_SIZE)},
-      'model': {'scene': 'none', 'aspp': False, 'attention': False, 'dtype': 'float32'}})
-  checkpoints.save_config(config, path)
-  h, w = CANVAS
-  variables = random_variables(checkpoints.model_from_config(config), jnp.zeros((1, h, w, 15)),
-                               jnp.zeros((1, h, w, 1)), None)
-  items = [(checkpoints.BEST_DIR, variables)]
-  if with_bbox:
-    items.append((checkpoints.BBOX_DIR, random_variables(models.BBoxWH(), jnp.zeros((1, 150)))))
-  for name, item in items:
-    mngr = checkpoints.manager(path / name, max_to_keep=1, best_metric='cmse', async_save=False)
-    checkpoints.save(mngr, 1, 'variables', item, {}, metrics={'cmse': 1.0})
-    mngr.wait_until_finished()
-    mngr.close()
-  return path
+IMAGE_SIZE = helpers.TINY_IMAGE_SIZE
+SCALE = helpers.TINY_SCALE
+CANVAS = helpers.TINY_CANVAS
 
 
 def walking_tracks(n: int) -> np.ndarray:
@@ -66,7 +30,7 @@ def walking_tracks(n: int) -> np.ndarray:
 
 @pytest.fixture(scope='session')
 def workdir(tmp_path_factory) -> pathlib.Path:
-  return make_workdir(tmp_path_factory.mktemp('workdir'))
+  return helpers.make_workdir(tmp_path_factory.mktemp('workdir'))
 
 
 @pytest.fixture(scope='session')
