@@ -185,8 +185,13 @@ def current_learning_rate(config: ml_collections.ConfigDict, state: TrainState) 
 
 def load_trunk_weights(config: ml_collections.ConfigDict, params: Any) -> Any:
   """Replaces the trunk's initial parameters by the converted ImageNet weights."""
-  if config.model.scene != 'features' or not config.init.trunk_weights:
+  if config.model.scene != 'features':
     return params
+  if not config.init.trunk_weights:
+    # A random frozen trunk would train without error and give a useless feature module.
+    raise TrainingError(
+        "config.init.trunk_weights: required with model.scene='features' (torchvision's "
+        'ConvNeXt-T IMAGENET1K_V1 state dict, or its conversion by python -m goalnet_jax.convert)')
   from goalnet_jax import convert
   trunk = convert.load_trunk(config.init.trunk_weights)
   return {**params, 'trunk': trunk}
