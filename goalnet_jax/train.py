@@ -543,8 +543,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         checkpoints.save(best, step, 'variables', model_variables(state),
                          {'epoch': epoch, 'metrics': last_metrics},
                          metrics={'cmse': last_metrics['cmse']})
-      save_periodic()
-      last_saved = step
+      if step not in periodic.all_steps():
+        save_periodic()
+        last_saved = step
   finally:
     for mngr in (periodic, best):
       mngr.wait_until_finished()
