@@ -1,0 +1,99 @@
+"""Learning curves from training workdirs, as a PNG.
+
+  python -m goalnet_jax.curves workdir/a[=label] [workdir/b[=label] ...] --output curves.png
+      [--baseline-cmse 1569]
+
+Reads each workdir's ``metrics.jsonl`` and ``config.json``; plots the training loss and the
+validation C_MSE against the number of training windows seen (steps x batch size), one line
+per run, and optionally a horizontal line for a baseline C_MSE. Needs matplotlib
+(``pip install goalnet-jax[plot]``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+from typing import Any
+
+from goalnet_jax import checkpoints
+
+
+class CurvesError(Exception):
+  """A workdir without readable metrics; the message names the file."""
+
+
+def read_run(workdir: pathlib.Path) -> dict[str, list[tuple[float, float]]]:
+  """``{'train_loss': [(windows, loss)], 'cmse': [(windows, cmse)]}`` of one workdir."""
+  metrics_path = workdir / checkpoints.METRICS_FILE
+  if not metrics_path.is_file():
+    raise CurvesError(f'{metrics_path}: no such file (is {workdir} a training workdir?)')
+  config = checkpoints.load_config(workdir)
+  batch = int(config.train.batch_size)
+  curves: dict[str, list[tuple[float, float]]] = {'train_loss': [], 'cmse': []}
+  for line_number, line in enumerate(metrics_path.read_text().splitlines(), start=1):
+    try:
+      record: dict[str, Any] = json.loads(line)
+    except json.JSONDecodeError as e:
+      raise CurvesError(f'{metrics_path}:{line_number}: not JSON ({e.msg})') from None
+    for key in curves:
+      if key in record:
+        curves[key].append((record['step'] * batch, float(record[key])))
+  if not curves['train_loss']:
+    raise CurvesError(f'{metrics_path}: no training-loss records')
+  return curves
+
+
+def plot(runs: dict[str, dict[str, list[tuple[float, float]]]], output: pathlib.Path, *,
+         baseline_cmse: float | None = None) -> None:
+  """Two panels (training loss; validation C_MSE, log scale) with one line per run."""
+  try:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+  except ImportError:
+    raise CurvesError('plotting needs matplotlib: pip install "goalnet-jax[plot]"') from None
+  fig, (loss_ax, cmse_ax) = plt.subplots(1, 2, figsize=(11, 4))
+  for label, curves in runs.items():
+    loss_ax.plot(*zip(*curves['train_loss']), label=label)
+    if curves['cmse']:
+      cmse_ax.plot(*zip(*curves['cmse']), marker='o', label=label)
+  if baseline_cmse is not None:
+    cmse_ax.axhline(baseline_cmse, color='grey', linestyle='--', label='constant velocity')
+  loss_ax.set(xlabel='training windows seen', ylabel='training loss (BCE x scale)',
+              title='training loss')
+  cmse_ax.set(xlabel='training windows seen', ylabel='validation C_MSE (px²)', yscale='log',
+              title='validation C_MSE (deterministic decoding)')
+  for ax in (loss_ax, cmse_ax):
+    ax.grid(alpha=0.3)
+    ax.legend()
+  fig.tight_layout()
+  output.parent.mkdir(parents=True, exist_ok=True)
+  fig.savefig(output, dpi=110)
+  plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(prog='python -m goalnet_jax.curves', description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument('runs', nargs='+', help='training workdirs, each optionally =label')
+  parser.add_argument('--output', required=True, type=pathlib.Path, help='PNG to write')
+  parser.add_argument('--baseline-cmse', type=float, default=None,
+                      help='draw this C_MSE as a dashed line (e.g. constant velocity)')
+  args = parser.parse_args(argv)
+  try:
+    runs = {}
+    for spec in args.runs:
+      path, _, label = spec.partition('=')
+      runs[label or pathlib.Path(path).name] = read_run(pathlib.Path(path))
+    plot(runs, args.output, baseline_cmse=args.baseline_cmse)
+  except (CurvesError, checkpoints.CheckpointError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  print(f'wrote {args.output}')
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

@@ -1,0 +1,40 @@
+"""Learning-curve PNGs from training workdirs."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import ml_collections
+import pytest
+
+from goalnet_jax import checkpoints, curves
+
+
+def _workdir(path, records):
+  config = ml_collections.ConfigDict({'train': {'batch_size': 8}})
+  checkpoints.save_config(config, path)
+  (path / checkpoints.METRICS_FILE).write_text(''.join(json.dumps(r) + '\n' for r in records))
+  return path
+
+
+def test_reads_windows_seen_and_writes_png(tmp_path):
+  run = _workdir(tmp_path / 'run', [
+      {'step': 10, 'epoch': 0, 'train_loss': 2.5},
+      {'step': 20, 'epoch': 0, 'train_loss': 2.0},
+      {'step': 20, 'epoch': 0, 'val_loss': 2.1, 'cmse': 5000.0, 'cfmse': 9000.0}])
+  data = curves.read_run(run)
+  assert data == {'train_loss': [(80, 2.5), (160, 2.0)], 'cmse': [(160, 5000.0)]}
+  output = tmp_path / 'out' / 'curves.png'
+  assert curves.main([f'{run}=mine', '--output', str(output), '--baseline-cmse', '1569']) == 0
+  image = cv2.imread(str(output))
+  assert image is not None and image.shape[0] > 100 and image.shape[1] > 100
+
+
+def test_missing_or_malformed_metrics_are_one_line_errors(tmp_path, capsys):
+  assert curves.main([str(tmp_path / 'nowhere'), '--output', str(tmp_path / 'x.png')]) == 2
+  assert 'metrics.jsonl: no such file' in capsys.readouterr().err
+  run = _workdir(tmp_path / 'bad', [{'step': 1, 'train_loss': 1.0}])
+  (run / checkpoints.METRICS_FILE).write_text('{"step": 1, "train_loss": 1.0}\nnot json\n')
+  with pytest.raises(curves.CurvesError, match=r'metrics.jsonl:2: not JSON'):
+    curves.read_run(run)
