@@ -1,7 +1,10 @@
 """Demo: synthetic tracks, trajectory-only model at scale 1/32; about 3 minutes on 2 CPU cores.
 
-The negative final bias (prior-probability init, SPEC §5) and a larger learning rate with
-warm-up make the heatmaps localise within a few hundred steps instead of epochs.
+The final 1x1 biases start at the prior-probability value (SPEC §5): a Gaussian target sums to
+about 1 over the canvas, so its mean is 1 / (H * W) and log(1 / (64 * 64)) = -8.3. Measured
+here after one demo epoch: validation C_MSE 110,100 with -8 against 220,500 with -16 (where the
+network first spends its steps raising the bias). Adam 1e-3 with a short warm-up instead of 1e-4.
+A few CPU minutes do not get it near constant velocity (C_MSE 174 on this split).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.data.rotate90 = False
   config.data.build_if_missing = True
   config.model.scene = 'none'
-  config.model.final_bias_init = -16.0
+  config.model.final_bias_init = -8.0
   config.train.batch_size = 8
   config.train.grad_accum_steps = 1
   config.train.learning_rate = 1e-3
