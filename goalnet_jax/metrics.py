@@ -44,17 +44,30 @@ def trajectory_metrics_per_sample(pred_bbox: jax.Array, gt_bbox: jax.Array
   Returns:
     Dict with keys ``TRAJECTORY_METRICS``, each (N,).
   """
-  gt = gt_bbox[:, None]
-  box_se = jnp.square(pred_bbox - gt)  # (N, K, T, 4)
-  center_se = jnp.square(box_centers(pred_bbox) - box_centers(gt))  # (N, K, T, 2)
+  box_se = jnp.square(pred_bbox - gt_bbox[:, None])  # (N, K, T, 4)
   best = lambda x: jnp.min(x, axis=1)
   return {
       'mse_15': best(box_se[:, :, :15].mean(axis=(2, 3))),
       'mse_30': best(box_se[:, :, :30].mean(axis=(2, 3))),
       'mse_45': best(box_se[:, :, :45].mean(axis=(2, 3))),
-      'cmse': best(center_se.mean(axis=(2, 3))),
-      'cfmse': best(center_se[:, :, -1].mean(axis=-1)),
+      **center_metrics_per_sample(box_centers(pred_bbox), box_centers(gt_bbox)),
   }
+
+
+def center_metrics_per_sample(pred_centers: jax.Array, gt_centers: jax.Array
+                              ) -> dict[str, jax.Array]:
+  """Best-of-K C_MSE and CF_MSE of every sample, from centres alone.
+
+  Args:
+    pred_centers: (N, K, T, 2) predicted centres.
+    gt_centers: (N, T, 2) ground-truth future centres.
+
+  Returns:
+    ``{'cmse': (N,), 'cfmse': (N,)}``.
+  """
+  center_se = jnp.square(pred_centers - gt_centers[:, None])  # (N, K, T, 2)
+  return {'cmse': jnp.min(center_se.mean(axis=(2, 3)), axis=1),
+          'cfmse': jnp.min(center_se[:, :, -1].mean(axis=-1), axis=1)}
 
 
 def trajectory_metrics(pred_bbox: jax.Array, gt_bbox: jax.Array) -> dict[str, jax.Array]:

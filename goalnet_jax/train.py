@@ -110,23 +110,6 @@ def scene_input(batch: dict[str, jax.Array], with_scene: bool) -> jax.Array | No
   return batch['scene'].astype(jnp.float32) / 255.0 if with_scene else None
 
 
-def center_metrics_per_sample(pred_centers: jax.Array, gt_centers: jax.Array
-                              ) -> dict[str, jax.Array]:
-  """C_MSE and CF_MSE (SPEC §7) of one prediction per sample.
-
-  Args:
-    pred_centers, gt_centers: (N, 45, 2) in original pixels.
-
-  Returns:
-    {'cmse': (N,), 'cfmse': (N,)}.
-  """
-  # A zero-size box at each centre has that centre, so the box metrics score the centres.
-  as_boxes = lambda c: jnp.concatenate([c, c], axis=-1)
-  per_sample = metrics_lib.trajectory_metrics_per_sample(as_boxes(pred_centers)[:, None],
-                                                         as_boxes(gt_centers))
-  return {'cmse': per_sample['cmse'], 'cfmse': per_sample['cfmse']}
-
-
 # ---------------------------------------------------------------------------------- optimizer
 
 
@@ -309,9 +292,11 @@ def eval_step(state: TrainState, batch: dict[str, jax.Array], *, model,
   per_sample = {'loss': losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
                                                        loss_scale=config.train.loss_scale)}
   gt_centers = metrics_lib.box_centers(batch['boxes'][:, NUM_OBSERVED:])
-  per_sample.update(center_metrics_per_sample(pred / config.data.scale, gt_centers))
+  per_sample.update(metrics_lib.center_metrics_per_sample((pred / config.data.scale)[:, None],
+                                                          gt_centers))
   baseline_boxes = baselines.constant_velocity(batch['boxes'][:, :NUM_OBSERVED])
-  baseline = center_metrics_per_sample(metrics_lib.box_centers(baseline_boxes), gt_centers)
+  baseline = metrics_lib.center_metrics_per_sample(
+      metrics_lib.box_centers(baseline_boxes)[:, None], gt_centers)
   per_sample.update({f'cv_{k}': v for k, v in baseline.items()})
   sums = metrics_lib.masked_sums(per_sample, batch['mask'])
   sums['count'] = jnp.sum(batch['mask'].astype(jnp.float32))
