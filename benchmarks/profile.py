@@ -1,0 +1,194 @@
+"""Where the time of one train step or one TTST batch goes, from the JAX profiler.
+
+``python -m benchmarks.profile --case train --module trajectory --scale paper --batch 8
+--out DIR`` compiles the case, runs it once untimed, traces one call with ``jax.profiler`` and
+attributes every traced XLA op to
+
+* a category — forward convolution, convolution backward (input or weight gradient), dot,
+  reduction (LayerNorm statistics, bias gradients, softmax), layout copy/transpose,
+  concatenation, elementwise — read from the optimised HLO of the executable, and
+* the model op it came from (the ``op_name`` metadata: module path and primitive).
+
+Writes ``DIR/profile.md`` and ``DIR/profile.json`` and keeps the trace in ``DIR/trace`` (open
+it with TensorBoard's profile plugin or perfetto). Op times are summed over the threads that
+ran them, so they can exceed the wall time of the call on a multi-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import functools
+import glob
+import gzip
+import json
+import pathlib
+import re
+import sys
+import time
+from typing import Any
+
+import jax
+
+from benchmarks import cases, timing
+from goalnet_jax import checkpoints, parallel, predict, train
+
+_INSTRUCTION = re.compile(r'\s*(?:ROOT )?%([\w.\-]+) = ')
+_COMPUTATION = re.compile(r'^%?([\w.\-]+) \(.*\{$')
+
+
+def parse_hlo(text: str) -> tuple[dict[str, str], dict[str, str]]:
+  """Instruction name -> its HLO line, and computation name -> its body, of an HLO module."""
+  instructions, bodies, current, lines = {}, {}, None, []
+  for line in text.splitlines():
+    match = _COMPUTATION.match(line)
+    if match:
+      current, lines = match.group(1), []
+      continue
+    if line.startswith('}') and current is not None:
+      bodies[current] = '\n'.join(lines)
+      current = None
+      continue
+    if current is not None:
+      lines.append(line)
+    match = _INSTRUCTION.match(line)
+    if match:
+      instructions[match.group(1)] = line
+  return instructions, bodies
+
+
+def classify(name: str, instructions: dict[str, str], bodies: dict[str, str]
+             ) -> tuple[str, str]:
+  """(category, model op) of one executed HLO instruction."""
+  line = instructions.get(name)
+  if line is None:
+    return 'runtime', name
+  called = re.search(r'calls=%([\w.\-]+)', line)
+  body = bodies.get(called.group(1), '') if called else line
+  op = re.search(r'op_name="([^"]+)"', line)
+  op = op.group(1) if op else ''
+  backward = 'transpose(' in op
+  op = re.sub(r'^jit\([^)]*\)/', '', op)
+  if ' convolution(' in body:
+    # The weight gradient is a convolution whose window is the whole feature map.
+    window = re.search(r'window=\{size=(\d+)x(\d+)', body)
+    big = window and int(window.group(1)) * int(window.group(2)) > 49
+    category = 'conv weight gradient' if big else ('conv input gradient' if backward else 'conv')
+  elif ' dot(' in body:
+    category = 'dot (backward)' if backward else 'dot'
+  elif ' reduce(' in body or ' reduce-window(' in body:
+    category = 'reduction'
+  elif ' transpose(' in body or re.search(r'\bcopy\b', name):
+    category = 'layout copy/transpose'
+  elif ' concatenate(' in body:
+    category = 'concatenate'
+  else:
+    category = 'elementwise'
+  return category, op
+
+
+def summarize_trace(trace_dir: pathlib.Path, hlo_text: str, top: int = 30) -> dict[str, Any]:
+  """Per-category and per-op time of the newest trace under ``trace_dir``."""
+  path = sorted(glob.glob(str(trace_dir / 'plugins' / 'profile' / '*' / '*.trace.json.gz')))[-1]
+  with gzip.open(path) as f:
+    events = json.load(f)['traceEvents']
+  instructions, bodies = parse_hlo(hlo_text)
+  by_category, by_op = collections.Counter(), collections.Counter()
+  for event in events:
+    if event.get('ph') != 'X' or event['name'] not in instructions:
+      continue
+    category, op = classify(event['name'], instructions, bodies)
+    by_category[category] += event['dur'] / 1e6
+    by_op[(category, op)] += event['dur'] / 1e6
+  total = sum(by_category.values())
+  return {
+      'op_seconds': total,
+      'categories': [{'category': k, 's': v, 'fraction': v / total}
+                     for k, v in by_category.most_common()],
+      'ops': [{'category': k[0], 'op': k[1], 's': v, 'fraction': v / total}
+              for k, v in by_op.most_common(top)],
+  }
+
+
+def build_case(args: argparse.Namespace) -> tuple[Any, tuple[Any, ...], bool]:
+  """(jitted function, arguments, carry) of the requested case."""
+  if args.case == 'train':
+    config = cases.make_config(args.module, cases.SCALES[args.scale], args.batch, args.dtype)
+    mesh = parallel.make_mesh()
+    model = checkpoints.model_from_config(config)
+    state = train.create_train_state(config, model, mesh)
+    data = cases.train_batch(config, args.batch, with_scene=args.module == 'full')
+    return (train.make_train_step(model, config, mesh),
+            (state, parallel.global_batch(data, mesh)), True)
+  config = cases.make_config(args.module, cases.SCALES[args.scale], args.batch, args.dtype)
+  model = checkpoints.model_from_config(config)
+  canvas = train.canvas_size(config)
+  variables = cases.init_variables(model, canvas)
+  obs_boxes = jax.numpy.asarray(cases.synthetic_boxes(args.batch)[:, :15])
+  scene = None if model.scene == 'none' else jax.numpy.asarray(
+      cases.synthetic_scene(args.batch, canvas))
+  fn = functools.partial(predict.predict_fn, model, num_samples=cases.NUM_SAMPLES, ttst=True,
+                         scale=config.data.scale, canvas=canvas)
+  keys = jax.random.split(jax.random.key(2), args.batch)
+  return jax.jit(fn), (variables, None, obs_boxes, scene, keys), False
+
+
+def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
+  lines = [f"# Profile: {meta['command']}\n",
+           f"Wall time of the traced call {meta['wall_s']:.3f} s; op time summed over threads "
+           f"{summary['op_seconds']:.3f} s.\n", '\n| category | s | share |', '|---|---|---|']
+  lines += [f"| {c['category']} | {c['s']:.3f} | {100 * c['fraction']:.1f}% |"
+            for c in summary['categories']]
+  lines += ['\n| category | op | s | share |', '|---|---|---|---|']
+  lines += [f"| {o['category']} | `{o['op'] or '-'}` | {o['s']:.3f} | {100 * o['fraction']:.1f}% |"
+            for o in summary['ops']]
+  return '\n'.join(lines) + '\n'
+
+
+def main(argv: list[str] | None = None) -> int:
+  argv = sys.argv[1:] if argv is None else argv
+  parser = argparse.ArgumentParser(prog='python -m benchmarks.profile',
+                                   description=__doc__.split('\n\n')[0])
+  parser.add_argument('--case', choices=('train', 'inference'), default='train')
+  parser.add_argument('--module', choices=('trajectory', 'full'), default='trajectory')
+  parser.add_argument('--scale', choices=tuple(cases.SCALES), default='paper')
+  parser.add_argument('--batch', type=int, default=8)
+  parser.add_argument('--dtype', choices=('float32', 'bfloat16'), default='float32')
+  parser.add_argument('--top', type=int, default=30, help='ops listed')
+  parser.add_argument('--cpu-convs', default='ynnpack', choices=('eigen', 'ynnpack'),
+                      help='XLA:CPU convolution library; Eigen convolutions run outside the '
+                           'traced thunks and show as no time')
+  parser.add_argument('--out', required=True, help='output folder')
+  args = parser.parse_args(argv)
+  if args.batch < 1:
+    print('error: --batch must be >= 1', file=sys.stderr)
+    return 2
+  from benchmarks import run
+  run.select_cpu_convs(args.cpu_convs)
+  out = pathlib.Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  fn, call_args, carry = build_case(args)
+  compiled = fn.lower(*call_args).compile()
+  hlo_text = compiled.as_text()
+  (out / 'optimized_hlo.txt').write_text(hlo_text)
+  call_args = list(call_args)
+  result = compiled(*call_args)
+  jax.block_until_ready(result)
+  if carry:
+    call_args[0] = result[0]
+  jax.profiler.start_trace(str(out / 'trace'), create_perfetto_trace=True)
+  start = time.perf_counter()
+  jax.block_until_ready(compiled(*call_args))
+  wall = time.perf_counter() - start
+  jax.profiler.stop_trace()
+  summary = summarize_trace(out / 'trace', hlo_text, args.top)
+  meta = {'command': 'python -m benchmarks.profile ' + ' '.join(argv), 'wall_s': wall,
+          'flops': timing.cost(compiled)[0]}
+  (out / 'profile.json').write_text(json.dumps({'meta': meta, **summary}, indent=1) + '\n')
+  (out / 'profile.md').write_text(markdown(summary, meta))
+  print(markdown(summary, meta))
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

@@ -1,0 +1,66 @@
+"""The benchmark suite's quick mode runs and writes complete, finite results (not a timed test)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from benchmarks import run, timing
+
+TIMED_FIELDS = ('compile_s', 'median_s', 'min_s', 'gflops', 'gflops_per_s', 'memory_bytes',
+                'process_peak_rss_bytes', 'peak_fraction')
+
+
+@pytest.fixture(scope='module')
+def results(tmp_path_factory):
+  out = tmp_path_factory.mktemp('bench')
+  assert run.main(['--quick', '--out', str(out)]) == 0
+  return json.loads((out / 'results.json').read_text()), (out / 'results.md').read_text()
+
+
+def _check_positive(entry, fields):
+  for field in fields:
+    assert timing.finite_positive(entry[field]), (field, entry[field])
+
+
+def test_sections_and_fields(results):
+  data, _ = results
+  assert timing.finite_positive(data['machine']['matmul_peak']['gflops_per_s'])
+  assert data['meta']['quick'] and data['meta']['command'].startswith('python -m benchmarks.run')
+  (train,) = data['train']
+  assert train['module'] == 'trajectory' and train['canvas'] == [64, 96]
+  _check_positive(train, TIMED_FIELDS + ('samples_per_s',))
+  (infer,) = data['inference']
+  assert infer['num_samples'] == 20 and infer['goals'] == 'ttst'
+  _check_positive(infer, TIMED_FIELDS + ('s_per_trajectory', 'trajectories_per_s'))
+  ops = {e['op']: e for e in data['ops']}
+  assert set(ops) == {'render_inputs', 'soft_argmax', 'ttst_goals', 'kmeans', 'upsample_x2_32ch'}
+  for entry in ops.values():
+    _check_positive(entry, ('compile_s', 'median_s'))
+
+
+def test_module_costs(results):
+  data, _ = results
+  modules = data['flops']['modules']
+  assert modules['encoder']['params'] == 286_784
+  assert modules['goal_decoder']['params'] == 915_410
+  assert modules['traj_decoder']['params'] == 929_200
+  assert modules['trunk']['params'] == 27_818_592
+  assert modules['head']['params'] == 3_528_438
+  assert modules['bbox']['params'] == 173_970
+  for entry in modules.values():
+    _check_positive(entry, ('gflops', 'gmacs'))
+  assert set(data['flops']['table1']) == {'extract', 'trajectory', 'bbox'}
+
+
+def test_markdown_has_every_section(results):
+  _, text = results
+  for heading in ('## Parameters and FLOPs', '## Training step', '## Inference',
+                  '## Ops alone'):
+    assert heading in text
+
+
+def test_bad_option_is_a_one_line_error(capsys):
+  assert run.main(['--sections', 'train,speed']) == 2
+  assert "--sections: unknown ['speed']" in capsys.readouterr().err
