@@ -234,6 +234,13 @@ class Synthetic(_WindowsBuilder):
                  'in the JAAD 1920x1080 pixel frame and 60/7 windows.')
   HOMEPAGE = 'https://data.nvision2.eecs.yorku.ca/JAAD_dataset/'  # the dataset it imitates
   CITATION = _GOALNET_CITATION
+  # A new version whenever ``data_prep.synthetic`` draws other tracks: records built by an
+  # older generator are then rebuilt instead of silently reused.
+  VERSION = tfds.core.Version('1.1.0')
+  RELEASE_NOTES = {
+      '1.0.0': 'Constant-velocity walkers and ego-motion.',
+      '1.1.0': 'Accelerating ego-motion (braking, turning), walkers that start and stop.',
+  }
 
   def __init__(self, *, size: int = synthetic.DEFAULT_SIZE, seed: int = 0, **kwargs):
     self._size = int(size)
