@@ -1,10 +1,13 @@
 """Demo: synthetic tracks, trajectory-only model at scale 1/32; about 3 minutes on 2 CPU cores.
 
 The final 1x1 biases start at the prior-probability value (SPEC §5): a Gaussian target sums to
-about 1 over the canvas, so its mean is 1 / (H * W) and log(1 / (64 * 64)) = -8.3. Measured
-here after one demo epoch: validation C_MSE 110,100 with -8 against 220,500 with -16 (where the
-network first spends its steps raising the bias). Adam 1e-3 with a short warm-up instead of 1e-4.
-A few CPU minutes do not get it near constant velocity (C_MSE 174 on this split).
+about 1 over the canvas, so its mean is 1 / (H * W) and log(1 / (64 * 64)) = -8.3 (-16 leaves
+the logits flat for the whole epoch: the network first spends its steps raising the bias).
+Adam 1e-3 with a short warm-up on batches of 2: at a fixed budget of about 750 windows, more
+and smaller updates localise much sooner (one epoch of the earlier synthetic tracks: C_MSE
+3,900 with batches of 4 at 2e-3 against 110,000 with batches of 8 at 1e-3). On the synthetic
+validation split, whose motion brakes to a stop more often than not, the epoch beats constant
+velocity (``tests/test_train_demo.py``).
 """
 
 from __future__ import annotations
@@ -23,14 +26,14 @@ def get_config() -> ml_collections.ConfigDict:
   config.data.build_if_missing = True
   config.model.scene = 'none'
   config.model.final_bias_init = -8.0
-  config.train.batch_size = 8
+  config.train.batch_size = 2
   config.train.grad_accum_steps = 1
   config.train.learning_rate = 1e-3
-  config.train.warmup_steps = 20
+  config.train.warmup_steps = 10
   config.train.grad_clip_norm = 1.0
   config.train.num_epochs = 1
-  config.train.log_every = 10
-  config.train.checkpoint_every = 50
+  config.train.log_every = 20
+  config.train.checkpoint_every = 100
   config.train.eval_batch_size = 32
   config.bbox.num_epochs = 50
   config.bbox.dropout_epochs = 10
