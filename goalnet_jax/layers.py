@@ -100,13 +100,36 @@ def activate(kind: str, x: jax.Array, *, name: str = 'act') -> jax.Array:
   return functions[kind](x)
 
 
+def _upsample_axis(x: jax.Array, factor: int, axis: int) -> jax.Array:
+  """Bilinear upsampling by an integer ``factor`` along ``axis`` (half-pixel centres).
+
+  Output sample ``factor * m + p`` sits at input coordinate ``m + (p + 0.5) / factor - 0.5``:
+  a fixed two-tap blend of ``x[m]`` with its left or right neighbour, the border sample
+  repeated. Written as shifted slices and a stack, XLA fuses it into one elementwise loop; the
+  general resampler (``jax.image.resize``) instead contracts with a dense (out x in) weight
+  matrix per axis, hundreds of multiply-adds per output value at 480x288.
+  """
+  size = x.shape[axis]
+  take = lambda start, stop: jax.lax.slice_in_dim(x, start, stop, axis=axis)
+  previous = jnp.concatenate([take(0, 1), take(0, size - 1)], axis)
+  following = jnp.concatenate([take(1, size), take(size - 1, size)], axis)
+  phases = []
+  for p in range(factor):
+    offset = (p + 0.5) / factor - 0.5
+    neighbour = following if offset >= 0 else previous
+    phases.append((1 - abs(offset)) * x + abs(offset) * neighbour)
+  shape = list(x.shape)
+  shape[axis] = size * factor
+  return jnp.stack(phases, axis + 1).reshape(shape)
+
+
 def resize_bilinear(x: jax.Array, factor: int) -> jax.Array:
   """Bilinear upsampling of ``(N, H, W, C)`` by ``factor`` with half-pixel centres.
 
-  Equals PyTorch's ``interpolate(mode='bilinear', align_corners=False)`` for upsampling.
+  Equals PyTorch's ``interpolate(mode='bilinear', align_corners=False)`` and
+  ``jax.image.resize(method='bilinear')`` for integer upsampling factors.
   """
-  n, h, w, c = x.shape
-  return jax.image.resize(x, (n, h * factor, w * factor, c), method='bilinear')
+  return _upsample_axis(_upsample_axis(x, factor, 1), factor, 2)
 
 
 class ConvNormAct(nn.Module):
