@@ -34,6 +34,9 @@ from goalnet_jax import sampling, train
 
 SCALES = {'paper': 0.25, 'reduced': 1 / 16, 'tiny': 0.05}  # canvases 288x480, 96x128, 64x96
 NUM_SAMPLES = 20  # K
+# Goals per trajectory-decoder call in inference: all 20 at once needs 17 GiB at 480x288 and
+# batch 8 (XLA's buffer assignment), 4 at a time 3.4 GiB.
+DECODE_CHUNK = 4
 SCENE_MODULES = {'trajectory': 'none', 'full': 'features', 'cached': 'features'}
 PAPER_TABLE1_G = {'extract': 22.770, 'trajectory': 20.821, 'bbox': 0.174e-3}
 
@@ -171,7 +174,7 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   obs_boxes = jnp.asarray(synthetic_boxes(batch)[:, :models.OBSERVED_STEPS])
   scene = None if model.scene == 'none' else jnp.asarray(synthetic_scene(batch, canvas))
   fn = functools.partial(predict.predict_fn, model, num_samples=num_samples, ttst=ttst,
-                         scale=scale, canvas=canvas)
+                         scale=scale, canvas=canvas, decode_chunk=DECODE_CHUNK)
   keys = jax.random.split(jax.random.key(2), batch)
   measurement = timing.measure(jax.jit(fn), (variables, bbox_variables, obs_boxes, scene, keys),
                                iters=iters)
@@ -179,6 +182,7 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   fields['trajectories_per_s'] = fields.pop('items_per_s')
   fields['num_samples'] = num_samples
   fields['goals'] = 'ttst' if ttst else 'top-k'
+  fields['decode_chunk'] = DECODE_CHUNK
   fields['s_per_trajectory'] = measurement.median_s / batch
   return fields
 

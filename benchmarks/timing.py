@@ -137,7 +137,8 @@ def measure(fn: Callable[..., Any], args: tuple[Any, ...], *, iters: int, warmup
     if carry:
       args[0] = out[0]
   return Measurement(compile_s=compile_s, times_s=times, cpu_times_s=cpu_times, flops=flops,
-                     bytes_accessed=accessed, memory_bytes=memory_bytes(compiled), device_peak_bytes=device_peak_bytes(),
+                     bytes_accessed=accessed, memory_bytes=memory_bytes(compiled),
+                     device_peak_bytes=device_peak_bytes(),
                      process_peak_rss_bytes=process_peak_rss_bytes())
 
 
