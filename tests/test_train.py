@@ -27,12 +27,13 @@ from tests.conftest import REPO_ROOT
 def data_dir(tmp_path_factory):
   from data_prep import build
   path = tmp_path_factory.mktemp('tfds')
-  build.build('synthetic', data_dir=path, scale=1 / 16, show_progress=False)
+  # 30 training videos: a 69-window test split, about the size the tests were tuned on.
+  build.build('synthetic', data_dir=path, size=30, scale=1 / 16, show_progress=False)
   return path
 
 
 def small_config(data_dir):
-  """The demo at scale 1/64 (32x32 canvas); trains on the 90-window test split (22 steps)."""
+  """The demo at scale 1/64 (32x32 canvas); trains on the 69-window test split (17 steps)."""
   config = demo.get_config()
   config.stage = 'goalnet'
   config.data.data_dir = str(data_dir)
