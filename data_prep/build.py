@@ -2,7 +2,7 @@
 
   python -m data_prep.build jaad --root JAAD --clips JAAD/JAAD_clips --scale 0.25 --data-dir DIR
   python -m data_prep.build pie --root PIE --clips PIE/PIE_clips --data-dir DIR
-  python -m data_prep.build synthetic --data-dir DIR [--size 24] [--seed 0]
+  python -m data_prep.build synthetic --data-dir DIR [--size 48] [--seed 0]
 
 Without ``--clips`` the records hold trajectories only (``scene_jpeg == b''``). Problems with
 the input (missing folder or split file, malformed XML, a bad box, an empty split) end with a

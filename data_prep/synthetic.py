@@ -32,7 +32,7 @@ from goalnet_jax import geometry
 
 SPLITS = ('train', 'val', 'test')
 IMAGE_SIZE = geometry.JAAD_IMAGE_SIZE
-DEFAULT_SIZE = 48  # training videos; val and test get a fifth each
+DEFAULT_SIZE = 48  # training videos (~750 windows); val and test get a fifth each (~100, ~170)
 FPS = 30.0
 FOCAL = 1400.0  # px, a ~69 degree horizontal field of view at 1920 px
 CAMERA_HEIGHT = 1.5  # m
