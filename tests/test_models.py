@@ -231,3 +231,13 @@ def test_bbox_input_and_boxes_round_trip():
   wh = jnp.concatenate([boxes[:, 15:, 2] - boxes[:, 15:, 0], boxes[:, 15:, 3] - boxes[:, 15:, 1]],
                        axis=-1)
   np.testing.assert_allclose(models.boxes_from_wh(centers[:, 15:], wh), boxes[:, 15:])
+
+
+@pytest.mark.parametrize('factor', [2, 4])
+def test_bilinear_stencil_equals_jax_image_resize(factor):
+  # The decoders and the head upsample with a fixed two-tap stencil; jax.image.resize's
+  # bilinear (half-pixel centres) is the reference that matches PyTorch's align_corners=False.
+  x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 5, 7, 3)), jnp.float32)
+  n, h, w, c = x.shape
+  expected = jax.image.resize(x, (n, h * factor, w * factor, c), method='bilinear')
+  np.testing.assert_allclose(layers.resize_bilinear(x, factor), expected, rtol=1e-6, atol=1e-6)
