@@ -358,6 +358,15 @@ def train_batches(config: ml_collections.ConfigDict, epoch: int) -> Iterable[dic
       shard_index=jax.process_index(), shard_count=jax.process_count())
 
 
+def steps_per_epoch(config: ml_collections.ConfigDict) -> int:
+  """Training batches per epoch on this process (``train_batches`` drops the remainder)."""
+  from goalnet_jax import input_pipeline
+  source, _ = input_pipeline.open_split(config.data.data_dir, config.data.name,
+                                        config.data.train_split)
+  windows = len(range(jax.process_index(), len(source), jax.process_count()))
+  return windows // parallel.local_batch_size(config.train.batch_size)
+
+
 def eval_batches(config: ml_collections.ConfigDict) -> Iterator[dict]:
   """This process's validation batches, masked beyond ``data.max_eval_examples``."""
   from goalnet_jax import input_pipeline
@@ -473,11 +482,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     checkpoints.save(periodic, step, 'state', state,
                      {'epoch': epoch, 'position': position, 'metrics': last_metrics})
 
+  epoch_steps = steps_per_epoch(config)
   try:
     while epoch < config.train.num_epochs and not out_of_steps():
       batches = itertools.islice(iter(train_batches(config, epoch)), position, None)
       bar = tqdm(batches, desc=f'epoch {epoch + 1}/{config.train.num_epochs}',
-                 initial=position, disable=jax.process_index() != 0, dynamic_ncols=True)
+                 initial=position, total=epoch_steps, disable=jax.process_index() != 0, dynamic_ncols=True)
       loss_sum, loss_count, tick = 0.0, 0, time.perf_counter()
       for batch in bar:
         # Saving before a step (not after) never writes a step twice when the epoch ends here.
