@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -12,6 +11,8 @@ import pytest
 from data_prep import build as build_lib
 from data_prep import trunk_cache
 from goalnet_jax import geometry, heatmaps, input_pipeline, models
+
+from helpers import random_variables
 
 SCALE = 0.05  # canvas 64x96, trunk output 2x3
 
@@ -27,11 +28,8 @@ def synthetic_dir(tmp_path_factory):
 def variables():
   """Random GoalNet variables (shapes from ``eval_shape``: no compiled or op-by-op init)."""
   canvas = geometry.padded_size(*geometry.JAAD_IMAGE_SIZE, SCALE)
-  zeros = lambda c: jax.ShapeDtypeStruct((1, *canvas, c), jnp.float32)
-  shapes = jax.eval_shape(models.GoalNet().init, jax.random.key(0), zeros(15), zeros(1),
-                          zeros(3))
-  rng = np.random.default_rng(0)
-  return jax.tree.map(lambda s: jnp.asarray(rng.normal(0, 0.05, s.shape), s.dtype), shapes)
+  zeros = lambda c: jnp.zeros((1, *canvas, c), jnp.float32)
+  return random_variables(models.GoalNet(), zeros(15), zeros(1), zeros(3))
 
 
 @pytest.fixture(scope='session')
