@@ -20,6 +20,8 @@ Keys:
   train.plateau_*: ReduceLROnPlateau on the validation loss (factor, patience, min lr, rtol).
   train.num_epochs / num_train_steps (-1: epochs decide): how long to train.
   train.log_every / checkpoint_every: in steps; train.max_to_keep: periodic checkpoints kept.
+  train.eval_every: also validate every N steps within an epoch (0: at epoch ends only); for
+    learning curves and the best checkpoint, the plateau schedule still steps once per epoch.
   train.eval_batch_size / async_checkpointing.
   bbox.*: the bbox stage (Adam lr, batch, epochs, SmoothL1 beta, early-dropout p0 and epochs).
 """
@@ -78,6 +80,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.num_train_steps = -1
   config.train.log_every = 50
   config.train.checkpoint_every = 5000
+  config.train.eval_every = 0
   config.train.max_to_keep = 2
   config.train.eval_batch_size = 8
   config.train.async_checkpointing = True

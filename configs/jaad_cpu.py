@@ -27,7 +27,8 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.grad_clip_norm = 1.0
   config.train.num_epochs = 1
   config.train.log_every = 20
-  config.train.checkpoint_every = 500
+  config.train.checkpoint_every = 250
+  config.train.eval_every = 500
   config.train.eval_batch_size = 32
   config.bbox.num_epochs = 500
   config.bbox.dropout_epochs = 60

@@ -482,6 +482,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     checkpoints.save(periodic, step, 'state', state,
                      {'epoch': epoch, 'position': position, 'metrics': last_metrics})
 
+  def keep(metrics: dict[str, float]) -> None:
+    """Logs validation metrics and keeps the weights if their C_MSE is the best so far."""
+    writer.write(step, {'epoch': epoch, **metrics})
+    if jax.process_index() == 0:
+      tqdm.write(f'epoch {epoch + 1}, step {step}: ' + ', '.join(
+          f'{k} {v:.4g}' for k, v in metrics.items()))
+    if step not in best.all_steps():
+      checkpoints.save(best, step, 'variables', model_variables(state),
+                       {'epoch': epoch, 'metrics': metrics}, metrics={'cmse': metrics['cmse']})
+
   epoch_steps = steps_per_epoch(config)
   try:
     while epoch < config.train.num_epochs and not out_of_steps():
@@ -515,6 +525,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
           loss_sum, loss_count, tick = 0.0, 0, time.perf_counter()
         if out_of_steps():
           break
+        if (config.train.eval_every > 0 and step % config.train.eval_every == 0
+            and position < epoch_steps):
+          # Mid-epoch validation only records (curves, best checkpoint): the plateau
+          # schedule still steps once per epoch, so training is the same with or without it.
+          keep(evaluate(state, eval_fn, config, mesh) | {'lr': current_learning_rate(config, state)})
       bar.close()
       if loss_count:
         _check_finite(float(loss_sum) / loss_count, step, workdir)
@@ -528,16 +543,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         # then trains exactly like one uninterrupted run.
         state = step_plateau(config, state, last_metrics['val_loss'])
       last_metrics['lr'] = current_learning_rate(config, state)
-      writer.write(step, {'epoch': epoch, **last_metrics})
-      if jax.process_index() == 0:
-        tqdm.write(f'epoch {epoch + 1}: ' + ', '.join(
-            f'{k} {v:.4g}' for k, v in last_metrics.items()))
+      keep(last_metrics)
       if epoch_done:
         epoch, position = epoch + 1, 0
-      if step not in best.all_steps():
-        checkpoints.save(best, step, 'variables', model_variables(state),
-                         {'epoch': epoch, 'metrics': last_metrics},
-                         metrics={'cmse': last_metrics['cmse']})
       if step not in periodic.all_steps():
         save_periodic()
         last_saved = step

@@ -112,6 +112,24 @@ def test_resume_continues_exactly(data_dir, tmp_path, monkeypatch):
   assert set(variables['params']) == {'encoder', 'goal_decoder', 'traj_decoder'}
 
 
+def test_mid_epoch_validation_only_records(data_dir, tmp_path):
+  config = small_config(data_dir)
+  plain = train.train_and_evaluate(config, tmp_path / 'plain')
+  config.train.eval_every = 5
+  with_curve = train.train_and_evaluate(config, tmp_path / 'curve')
+  # 17 steps per epoch: validation at 5, 10, 15 and the epoch end, in both epochs.
+  lines = [json.loads(l) for l in (tmp_path / 'curve' / 'metrics.jsonl').read_text().splitlines()]
+  assert [l['step'] for l in lines if 'cmse' in l] == [5, 10, 15, 17, 20, 25, 30, 34]
+  # The training itself (params, plateau, end-of-epoch metrics) is unchanged.
+  assert with_curve == plain
+  jax.tree.map(np.testing.assert_array_equal, _params(tmp_path / 'plain'),
+               _params(tmp_path / 'curve'))
+  best_step = min((l for l in lines if 'cmse' in l), key=lambda l: l['cmse'])['step']
+  best = checkpoints.manager(tmp_path / 'curve' / checkpoints.BEST_DIR, max_to_keep=1,
+                             best_metric='cmse')
+  assert best.all_steps() == [best_step]
+
+
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
   config = small_config(data_dir)
   original = train.train_batches
