@@ -31,18 +31,22 @@ def read_run(workdir: pathlib.Path) -> dict[str, list[tuple[float, float]]]:
     raise CurvesError(f'{metrics_path}: no such file (is {workdir} a training workdir?)')
   config = checkpoints.load_config(workdir)
   batch = int(config.train.batch_size)
-  curves: dict[str, list[tuple[float, float]]] = {'train_loss': [], 'cmse': []}
+  # A resumed run repeats the steps after its last checkpoint: the later record of a step wins.
+  by_step: dict[str, dict[int, float]] = {'train_loss': {}, 'cmse': {}}
   for line_number, line in enumerate(metrics_path.read_text().splitlines(), start=1):
     try:
       record: dict[str, Any] = json.loads(line)
     except json.JSONDecodeError as e:
       raise CurvesError(f'{metrics_path}:{line_number}: not JSON ({e.msg})') from None
-    for key in curves:
+    if record.get('stage') == 'bbox':
+      continue
+    for key, values in by_step.items():
       if key in record:
-        curves[key].append((record['step'] * batch, float(record[key])))
-  if not curves['train_loss']:
+        values[int(record['step'])] = float(record[key])
+  if not by_step['train_loss']:
     raise CurvesError(f'{metrics_path}: no training-loss records')
-  return curves
+  return {key: [(step * batch, value) for step, value in sorted(values.items())]
+          for key, values in by_step.items()}
 
 
 def plot(runs: dict[str, dict[str, list[tuple[float, float]]]], output: pathlib.Path, *,

@@ -4,13 +4,18 @@ Command line::
 
   # A trained model on the TFDS records of its config (test split, best of 20, TTST):
   python -m goalnet_jax.evaluate --checkpoint workdir/jaad [--split test] [--num-samples 20] \\
-      [--no-ttst] [--nll-samples 2000] [--batch-size 8] [--max-windows N] [--output PREFIX]
+      [--no-ttst] [--nll-samples 2000] [--batch-size 8] [--max-windows N | --subset N] \\
+      [--output PREFIX]
   # The constant-velocity baseline straight from the annotations (no checkpoint, no records):
   python -m goalnet_jax.evaluate --baseline cv --dataset jaad --data-root data/JAAD --split test
 
 It prints one row of Table 2 (MSE 0.5/1.0/1.5 s, C_MSE, CF_MSE, NLL; SPEC §7) and writes it to
 ``PREFIX.json`` and ``PREFIX.md`` (default prefix: ``<checkpoint>/eval_<split>`` or
 ``eval_cv_<split>``).
+
+``--subset N`` scores N windows drawn at random without replacement (``--subset-seed``; the
+record indices are written to the JSON), for numbers on a representative sample of a split that
+is too slow to score whole; ``--max-windows N`` takes the first N, which come from few videos.
 
 ``--dataset synthetic`` without ``--data-dir`` scores the windows of ``data_prep.synthetic``'s
 generator (default size and seed).
@@ -123,15 +128,27 @@ def evaluate_batches(batches: Iterable[Batch], predict_batch: PredictBatch, *,
 # --- Batches -------------------------------------------------------------------------------
 
 
-def window_batches(boxes: np.ndarray, batch_size: int) -> Iterator[Batch]:
-  """Fixed-size batches of (N, 60, 4) windows, the last padded (mask False, index -1)."""
+def window_batches(boxes: np.ndarray, batch_size: int, indices: np.ndarray | None = None
+                   ) -> Iterator[Batch]:
+  """Fixed-size batches of (N, 60, 4) windows, the last padded (mask False, index -1).
+
+  ``indices`` are the windows' record indices (default 0…N-1); they seed the sampling.
+  """
+  indices = np.arange(len(boxes)) if indices is None else np.asarray(indices)
   for start in range(0, len(boxes), batch_size):
     chunk = boxes[start:start + batch_size]
     valid = len(chunk)
     pad = batch_size - valid
     yield {'boxes': np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)]),
            'mask': np.arange(batch_size) < valid,
-           'index': np.concatenate([np.arange(start, start + valid), np.full(pad, -1)])}
+           'index': np.concatenate([indices[start:start + valid], np.full(pad, -1)])}
+
+
+def random_subset(num_windows: int, size: int, seed: int) -> np.ndarray:
+  """``size`` sorted record indices drawn without replacement from ``num_windows``."""
+  if not 0 < size <= num_windows:
+    raise EvaluationError(f'--subset: {size} windows asked of a split of {num_windows}')
+  return np.sort(np.random.default_rng(seed).choice(num_windows, size, replace=False))
 
 
 def limit_windows(batches: Iterable[Batch], max_windows: int | None) -> Iterator[Batch]:
@@ -266,6 +283,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                       'NLL draws)')
   parser.add_argument('--batch-size', type=int, default=8)
   parser.add_argument('--max-windows', type=int, help='only the first N windows of the split')
+  parser.add_argument('--subset', type=int,
+                      help='N windows drawn at random from the split (see --subset-seed)')
+  parser.add_argument('--subset-seed', type=int, default=0, help='seed of --subset')
   parser.add_argument('--seed', type=int, default=0)
   parser.add_argument('--output', help='output prefix for .json and .md')
   return parser.parse_args(argv)
@@ -281,6 +301,8 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
       raise EvaluationError(f'--{flag.replace("_", "-")} must be positive')
   if args.nll_samples < 0 or 0 < args.nll_samples < 5:
     raise EvaluationError('--nll-samples must be 0 (skip) or at least 5 (a 4-D KDE)')
+  if args.subset is not None and args.max_windows is not None:
+    raise EvaluationError('pass at most one of --subset and --max-windows')
   config = load_config_file(args.config) if args.config else None
   predictor = None
   if args.checkpoint:
@@ -317,9 +339,13 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
       raise EvaluationError('--data-root: annotations have no scenes; this model needs the '
                             'TFDS records built with clips')
     boxes = annotation_windows(name, args.data_root, args.split)
-    total_windows = len(boxes) if args.max_windows is None else min(len(boxes),
-                                                                     args.max_windows)
-    batches = window_batches(boxes[:total_windows], args.batch_size)
+    if args.subset is not None:
+      records = random_subset(len(boxes), args.subset, args.subset_seed)
+    else:
+      records = np.arange(len(boxes) if args.max_windows is None
+                          else min(len(boxes), args.max_windows))
+    total_windows = len(records)
+    batches = window_batches(boxes[records], args.batch_size, records)
     settings['source'] = args.data_root or 'synthetic generator'
   else:
     from goalnet_jax import input_pipeline
@@ -328,14 +354,21 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     # The baseline reads only the boxes, which do not depend on the scale.
     scale = predictor.scale if predictor else float(config.data.scale if config else 1.0)
     try:
+      records = None
+      if args.subset is not None:
+        source, _ = input_pipeline.open_split(data_dir, name, args.split)
+        records = random_subset(len(source), args.subset, args.subset_seed)
       dataset = input_pipeline.create_dataset(
           data_dir, name, args.split, batch_size=args.batch_size, scale=scale, train=False,
-          with_scene=bool(predictor and predictor.uses_scene))
+          with_scene=bool(predictor and predictor.uses_scene), records=records)
     except (input_pipeline.DatasetNotFoundError, ValueError) as e:
       raise EvaluationError(f'--data-dir: {e}') from None
     batches = limit_windows(dataset, args.max_windows)
-    total_windows = None if args.max_windows is None else args.max_windows
+    total_windows = args.max_windows if records is None else len(records)
     settings['source'] = str(data_dir)
+  if records is not None and args.subset is not None:
+    settings.update(subset=args.subset, subset_seed=args.subset_seed,
+                    subset_records=[int(i) for i in records])
   total = None if total_windows is None else math.ceil(total_windows / args.batch_size)
   result = evaluate_batches(batches, predict_batch, num_samples=num_samples,
                             ttst=not args.no_ttst, nll_samples=nll_samples, total=total)

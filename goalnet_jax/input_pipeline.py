@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any
+from typing import Any, Sequence
 
 import cv2
 import grain
@@ -179,14 +179,15 @@ def _eval_example(index, *, source, padding, **kwargs):
   return make_example(source[int(index)], int(index), **kwargs)
 
 
-def _eval_indices(num_records: int, batch_size: int, shard_index: int,
+def _eval_indices(records: np.ndarray, batch_size: int, shard_index: int,
                   shard_count: int) -> np.ndarray:
-  """This shard's contiguous record block, padded with -1 to a count equal on every shard."""
-  block = math.ceil(num_records / shard_count)
-  start = min(shard_index * block, num_records)
-  stop = min(start + block, num_records)
+  """This shard's contiguous block of ``records``, padded with -1 to a count equal on every
+  shard."""
+  block = math.ceil(len(records) / shard_count)
+  start = min(shard_index * block, len(records))
+  stop = min(start + block, len(records))
   indices = np.full(math.ceil(block / batch_size) * batch_size, -1, np.int64)
-  indices[:stop - start] = np.arange(start, stop)
+  indices[:stop - start] = records[start:stop]
   return indices
 
 
@@ -194,7 +195,8 @@ def create_dataset(data_dir: str, name: str, split: str, *, batch_size: int, sca
                    train: bool, seed: int = 0, num_workers: int = 0, hflip: bool | None = None,
                    rotate90: bool = False, with_scene: bool | None = None,
                    num_epochs: int | None = None, shard_index: int = 0,
-                   shard_count: int = 1) -> grain.IterDataset:
+                   shard_count: int = 1, records: Sequence[int] | None = None
+                   ) -> grain.IterDataset:
   """Batches of a split (see the module docstring for the fields and the augmentation).
 
   Args:
@@ -211,6 +213,7 @@ def create_dataset(data_dir: str, name: str, split: str, *, batch_size: int, sca
     with_scene: decode scenes; default: whether the records have them.
     num_epochs: training epochs (None: forever).
     shard_index, shard_count: this process's share (``jax.process_index/process_count``).
+    records: evaluation only: these record indices, in this order (default: all).
 
   Returns:
     A grain ``IterDataset``; iterating it yields the batch dicts.
@@ -233,6 +236,14 @@ def create_dataset(data_dir: str, name: str, split: str, *, batch_size: int, sca
   canvas = geometry.padded_size(*image_size, scale)
   common = dict(source=source, scale=scale, canvas=canvas, with_scene=with_scene)
   num_records = len(source)
+  if records is not None:
+    if train:
+      raise ValueError('records selects evaluation windows; training reads the whole split')
+    records = np.asarray(records, np.int64).reshape(-1)
+    if records.size and not (0 <= records.min() and records.max() < num_records):
+      raise ValueError(f'records must be in [0, {num_records}) for {name}/{split}')
+  else:
+    records = np.arange(num_records)
   if train:
     turns = allowed_turns(image_size, scale) if rotate90 else (0,)
     hflip = True if hflip is None else bool(hflip)
@@ -246,7 +257,7 @@ def create_dataset(data_dir: str, name: str, split: str, *, batch_size: int, sca
     ds = ds.batch(batch_size, drop_remainder=True)
   else:
     padding = _padding_example(canvas, with_scene, image_size)
-    indices = _eval_indices(num_records, batch_size, shard_index, shard_count)
+    indices = _eval_indices(records, batch_size, shard_index, shard_count)
     ds = grain.MapDataset.source(indices).map(
         functools.partial(_eval_example, padding=padding, **common))
     ds = ds.batch(batch_size)

@@ -113,3 +113,39 @@ def test_records_and_annotations_agree(tmp_path):
   assert from_records['num_windows'] == direct['num_windows'] == len(boxes)
   for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse'):
     np.testing.assert_allclose(from_records[key], direct[key], rtol=1e-5, err_msg=key)
+
+
+def test_random_subset_scores_exactly_the_drawn_windows(tmp_path, capsys):
+  from data_prep import build, synthetic
+  build.build('synthetic', data_dir=tmp_path / 'tfds', size=2, scale=1 / 16,
+              show_progress=False)
+  config = pathlib.Path(__file__).resolve().parents[1] / 'configs' / 'demo.py'
+  common = ['--baseline', 'cv', '--config', str(config), '--batch-size', '4', '--subset', '9',
+            '--subset-seed', '3']
+  assert evaluate.main(common + ['--data-dir', str(tmp_path / 'tfds'), '--output',
+                                 str(tmp_path / 'records')]) == 0
+  assert evaluate.main(common + ['--dataset', 'synthetic', '--output',
+                                 str(tmp_path / 'annotations')]) == 0
+  records = json.loads((tmp_path / 'records.json').read_text())
+  annotations = json.loads((tmp_path / 'annotations.json').read_text())
+  boxes = synthetic.load_windows('test', size=2).boxes
+  chosen = evaluate.random_subset(len(boxes), 9, 3)
+  assert records['settings']['subset_records'] == chosen.tolist()
+  assert len(set(chosen.tolist())) == 9 and chosen.max() > 9  # random, not the first nine
+  direct = evaluate.evaluate_batches(evaluate.window_batches(boxes[chosen], 5, chosen),
+                                     evaluate.constant_velocity_batch, num_samples=1)
+  # Without --data-dir the synthetic windows come from the generator at its default size.
+  generated = synthetic.load_windows('test').boxes
+  picked = evaluate.random_subset(len(generated), 9, 3)
+  assert annotations['settings']['subset_records'] == picked.tolist()
+  direct_generated = evaluate.evaluate_batches(
+      evaluate.window_batches(generated[picked], 5, picked), evaluate.constant_velocity_batch,
+      num_samples=1)
+  for key in ('mse_15', 'mse_45', 'cmse', 'cfmse'):
+    np.testing.assert_allclose(records['metrics'][key], direct[key], rtol=1e-5, err_msg=key)
+    np.testing.assert_allclose(annotations['metrics'][key], direct_generated[key], rtol=1e-5,
+                               err_msg=key)
+  assert records['metrics']['num_windows'] == 9
+  assert evaluate.main(common[:-4] + ['--subset', str(len(generated) + 1), '--dataset',
+                                      'synthetic']) == 2
+  assert '--subset' in capsys.readouterr().err

@@ -218,6 +218,17 @@ def test_errors(synthetic_dir, tmp_path, pie_root):
   batch = _take(ip.create_dataset(str(tmp_path), 'pie', 'test', batch_size=2, scale=SCALE,
                                   train=False), 1)[0]
   assert 'scene' not in batch
+  with pytest.raises(ValueError, match=r'records must be in \[0, 72\)'):
+    ip.create_dataset(str(tmp_path), 'pie', 'test', batch_size=2, scale=SCALE, train=False,
+                      records=[0, 72])
+  with pytest.raises(ValueError, match='training reads the whole split'):
+    ip.create_dataset(str(tmp_path), 'pie', 'test', batch_size=2, scale=SCALE, train=True,
+                      records=[0])
+  # Selected records come in the given order, padded to whole batches.
+  picked = _take(ip.create_dataset(str(tmp_path), 'pie', 'test', batch_size=2, scale=SCALE,
+                                   train=False, records=[4, 1, 3]), 2)
+  assert [b['index'].tolist() for b in picked] == [[4, 1], [3, -1]]
+  assert [b['mask'].tolist() for b in picked] == [[True, True], [True, False]]
 
 
 def test_worker_processes_give_the_same_batches(synthetic_dir):
