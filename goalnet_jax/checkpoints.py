@@ -11,13 +11,21 @@ A training workdir holds::
 
 Each Orbax step folder holds the items ``state`` (checkpoints/), ``variables`` (best/, bbox/)
 and ``meta`` (JSON: epoch, position in the epoch, metrics).
+
+A trained model to share (no optimizer state, no periodic checkpoints) is a workdir with only
+config.json, best/, bbox/ and metrics.jsonl::
+
+  python -m goalnet_jax.checkpoints export WORKDIR DEST [--data-dir data/tfds]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
-from typing import Any
+import shutil
+import sys
+from typing import Any, Sequence
 
 import jax.numpy as jnp
 import ml_collections
@@ -144,3 +152,69 @@ def load_for_inference(path: str | pathlib.Path
   bbox_variables = (_restore_variables(bbox_dir, None)
                     if bbox_dir.exists() and any(bbox_dir.iterdir()) else None)
   return config, variables, bbox_variables
+
+
+def _latest_meta(directory: pathlib.Path) -> tuple[int, dict[str, Any]]:
+  with ocp.CheckpointManager(directory.absolute(),
+                             options=ocp.CheckpointManagerOptions(read_only=True)) as mngr:
+    step = mngr.best_step()
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+      raise CheckpointError(f'{directory}: no checkpoints')
+    _, meta = restore(mngr, step, 'variables')
+  return step, meta
+
+
+def export_for_inference(workdir: str | pathlib.Path, dest: str | pathlib.Path, *,
+                         data_dir: str | None = None) -> pathlib.Path:
+  """Writes the inference part of a training workdir (see the module docstring) to ``dest``.
+
+  The best model variables and the bbox variables keep their step numbers, metadata and
+  validation metrics; ``data_dir`` replaces the machine-specific ``config.data.data_dir``.
+  """
+  workdir, dest = pathlib.Path(workdir), pathlib.Path(dest)
+  if dest.exists():
+    raise CheckpointError(f'{dest}: already exists')
+  config, variables, bbox_variables = load_for_inference(workdir)
+  if data_dir is not None:
+    config.data.data_dir = data_dir
+  save_config(config, dest)
+  # (folder, variables, the metric train.py / train_bbox.py rank that folder by)
+  parts = [(BEST_DIR, variables, 'cmse')]
+  if bbox_variables is not None:
+    parts.append((BBOX_DIR, bbox_variables, 'val_loss'))
+  for name, item, best_metric in parts:
+    has_source = (workdir / name).exists() and any((workdir / name).iterdir())
+    step, meta = _latest_meta(workdir / name) if has_source else (0, {})
+    metric = meta.get('metrics', {}).get(best_metric)
+    ranked = metric is not None
+    with manager(dest / name, max_to_keep=1, async_save=False,
+                 best_metric=best_metric if ranked else None) as mngr:
+      save(mngr, step, 'variables', item, meta,
+           metrics={best_metric: metric} if ranked else None)
+  if (workdir / METRICS_FILE).exists():
+    shutil.copyfile(workdir / METRICS_FILE, dest / METRICS_FILE)
+  return dest
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(prog='python -m goalnet_jax.checkpoints',
+                                   description='Checkpoint utilities.')
+  commands = parser.add_subparsers(dest='command', required=True)
+  export = commands.add_parser('export', help='copy the inference part of a training workdir')
+  export.add_argument('workdir')
+  export.add_argument('dest')
+  export.add_argument('--data-dir', help='config.data.data_dir to write (default: unchanged)')
+  args = parser.parse_args(argv)
+  try:
+    dest = export_for_inference(args.workdir, args.dest, data_dir=args.data_dir)
+  except CheckpointError as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  size = sum(f.stat().st_size for f in dest.rglob('*') if f.is_file())
+  print(f'wrote {dest} ({size / 2**20:.1f} MiB)')
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())
