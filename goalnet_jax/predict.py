@@ -336,13 +336,21 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--no-ttst', action='store_true', help='sample goals without TTST')
   parser.add_argument('--batch-size', type=int, default=8)
   parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--decode-chunk', type=int,
+                      help='goals per trajectory-decoder call (divides K; default all K). At the '
+                           "paper's 480x288, K=20 at batch 8 needs ~17 GiB at once, ~3.4 GiB "
+                           'in chunks of 4')
   args = parser.parse_args(argv)
   from goalnet_jax import checkpoints
   try:
     if args.num_samples < 2 or args.batch_size < 1:
       raise PredictInputError('--num-samples must be >= 2 and --batch-size >= 1')
+    if args.decode_chunk is not None and (args.decode_chunk < 1
+                                          or args.num_samples % args.decode_chunk):
+      raise PredictInputError(f'--decode-chunk {args.decode_chunk} must be a positive divisor '
+                              f'of --num-samples {args.num_samples}')
     predictor = Predictor(args.checkpoint, num_samples=args.num_samples, ttst=not args.no_ttst,
-                          seed=args.seed)
+                          seed=args.seed, decode_chunk=args.decode_chunk)
     result = predict_file(predictor, args.input, args.output, batch_size=args.batch_size)
   except (PredictInputError, checkpoints.CheckpointError) as e:
     print(f'error: {e}', file=sys.stderr)

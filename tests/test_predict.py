@@ -89,6 +89,11 @@ def test_cli_writes_predictions(workdir, tmp_path):
   assert np.asarray(first['boxes']).shape == (4, 45, 4)
   assert np.asarray(first['goals']).shape == (4, 2)
   assert result['ttst'] is True and result['num_samples'] == 4
+  # Decoding the goals two at a time bounds memory and gives the same futures.
+  chunked = tmp_path / 'chunked.json'
+  assert predict.main(args[:5] + [str(chunked)] + args[6:] + ['--decode-chunk', '2']) == 0
+  for want, got in zip(result['predictions'], json.loads(chunked.read_text())['predictions']):
+    np.testing.assert_allclose(got['boxes'], want['boxes'], rtol=1e-5, atol=1e-3)
 
 
 def _bad(data_edit):
@@ -135,6 +140,9 @@ def test_scene_required_and_cli_error_exit(workdir, tmp_path, capsys):
   code = predict.main(['--checkpoint', str(tmp_path / 'nowhere'), '--input', str(bad),
                        '--output', str(tmp_path / 'o.json')])
   assert code == 2
+  code = predict.main(['--checkpoint', str(workdir), '--input', str(bad), '--output',
+                       str(tmp_path / 'o.json'), '--num-samples', '4', '--decode-chunk', '3'])
+  assert code == 2 and '--decode-chunk 3 must be a positive divisor' in capsys.readouterr().err
 
 
 def test_scene_canvas_pads_bottom_right():
