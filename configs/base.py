@@ -17,6 +17,8 @@ Keys:
   init.trunk_weights: ConvNeXt-T weights for scene='features' (converted torchvision file).
   train.batch_size: global windows per step; train.grad_accum_steps: steps per update.
   train.learning_rate / warmup_steps / grad_clip_norm (0: off) / loss_scale (x1000 in SPEC §5).
+  train.lr_decay_steps / lr_decay_factor: multiply the learning rate by the factor at each of
+    these optimizer updates (step decay; none by default).
   train.plateau_*: ReduceLROnPlateau on the validation loss (factor, patience, min lr, rtol).
   train.num_epochs / num_train_steps (-1: epochs decide): how long to train.
   train.log_every / checkpoint_every: in steps; train.max_to_keep: periodic checkpoints kept.
@@ -70,6 +72,8 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.grad_accum_steps = 8
   config.train.learning_rate = 1e-4
   config.train.warmup_steps = 0
+  config.train.lr_decay_steps = ()
+  config.train.lr_decay_factor = 0.2
   config.train.grad_clip_norm = 0.0
   config.train.loss_scale = 1000.0
   config.train.plateau_factor = 0.2

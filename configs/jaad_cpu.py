@@ -1,7 +1,8 @@
-"""JAAD, trajectory only at scale 1/16: one epoch (2,123 steps of 8) in about 1-2 h on 2 CPU cores.
+"""JAAD, trajectory only at scale 1/16: two epochs (2 x 2,123 steps of 8), ~1 h on 2 CPU cores.
 
 Compared with the authors' recipe: no scene (the ConvNeXt trunk dominates CPU cost), real
-batches of 8 instead of accumulation, Adam 1e-3 with warm-up and clipping, final 1x1 biases
+batches of 8 instead of accumulation, Adam 1e-3 with warm-up and clipping, divided by 5 after
+the first epoch (validation C_MSE stops improving at 1e-3 after ~12k windows), final 1x1 biases
 initialised to -16 (SPEC §5: without it the soft-argmax stays swamped by the background for
 thousands of samples), horizontal flips only, and validation on 1,000 windows.
 """
@@ -24,8 +25,9 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.grad_accum_steps = 1
   config.train.learning_rate = 1e-3
   config.train.warmup_steps = 200
+  config.train.lr_decay_steps = (2123,)  # one epoch of the 16,991 JAAD training windows
   config.train.grad_clip_norm = 1.0
-  config.train.num_epochs = 1
+  config.train.num_epochs = 2
   config.train.log_every = 20
   config.train.checkpoint_every = 250
   config.train.eval_every = 500

@@ -114,11 +114,19 @@ def scene_input(batch: dict[str, jax.Array], with_scene: bool) -> jax.Array | No
 
 
 def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
-  """Linear warm-up over ``train.warmup_steps`` optimizer updates, then constant."""
+  """Linear warm-up over ``train.warmup_steps`` optimizer updates, then constant, times
+  ``train.lr_decay_factor`` at each of ``train.lr_decay_steps`` (updates)."""
   lr = config.train.learning_rate
   if config.train.warmup_steps <= 0:
-    return optax.constant_schedule(lr)
-  return optax.linear_schedule(lr / config.train.warmup_steps, lr, config.train.warmup_steps)
+    warmup = optax.constant_schedule(lr)
+  else:
+    warmup = optax.linear_schedule(lr / config.train.warmup_steps, lr, config.train.warmup_steps)
+  boundaries = tuple(config.train.get('lr_decay_steps', ()))
+  if not boundaries:
+    return warmup
+  decay = optax.piecewise_constant_schedule(
+      1.0, {int(step): config.train.lr_decay_factor for step in boundaries})
+  return lambda count: warmup(count) * decay(count)
 
 
 def param_labels(params: Any) -> Any:

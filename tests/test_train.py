@@ -172,6 +172,18 @@ def test_plateau_reduces_lr_after_patience(data_dir):
   np.testing.assert_allclose(scales, [1, 1, 1, 1, 0.2, 0.2, 0.2, 0.2 * 0.2], rtol=1e-6)
 
 
+def test_learning_rate_warms_up_then_steps_down(data_dir):
+  config = small_config(data_dir)
+  config.train.learning_rate = 1e-3
+  config.train.warmup_steps = 10
+  config.train.lr_decay_steps = (30, 50)
+  config.train.lr_decay_factor = 0.5
+  schedule = train.learning_rate_schedule(config)
+  got = [float(schedule(step)) for step in (0, 9, 10, 29, 30, 49, 50, 1000)]
+  np.testing.assert_allclose(got, [1e-4, 9.1e-4, 1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4],
+                             rtol=1e-6)
+
+
 def test_frozen_trunk_has_no_optimizer_state(data_dir):
   config = small_config(data_dir)
   config.train.grad_accum_steps = 2
