@@ -65,8 +65,9 @@ def plot(runs: dict[str, dict[str, list[tuple[float, float]]]], output: pathlib.
       cmse_ax.plot(*zip(*curves['cmse']), marker='o', label=label)
   if baseline_cmse is not None:
     cmse_ax.axhline(baseline_cmse, color='grey', linestyle='--', label='constant velocity')
+  # Log scales: recipes differ by orders of magnitude early on (e.g. the final-bias init).
   loss_ax.set(xlabel='training windows seen', ylabel='training loss (BCE x scale)',
-              title='training loss')
+              yscale='log', title='training loss')
   cmse_ax.set(xlabel='training windows seen', ylabel='validation C_MSE (px²)', yscale='log',
               title='validation C_MSE (deterministic decoding)')
   for ax in (loss_ax, cmse_ax):
