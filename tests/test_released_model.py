@@ -1,0 +1,53 @@
+"""The trained JAAD model shipped in checkpoints/jaad_trajectory_only works after install."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+
+from goalnet_jax import checkpoints, evaluate, predict
+from tests.conftest import REPO_ROOT
+
+RELEASED = REPO_ROOT / 'checkpoints' / 'jaad_trajectory_only'
+
+
+def test_loads_within_size_limit():
+  size = sum(f.stat().st_size for f in RELEASED.rglob('*') if f.is_file())
+  assert size <= 15 * 2**20, size
+  config, variables, bbox = checkpoints.load_for_inference(RELEASED)
+  assert config.data.name == 'jaad' and config.model.scene == 'none'
+  assert bbox is not None
+  count = lambda tree: sum(np.size(x) for x in jax.tree.leaves(tree))
+  # SPEC §4: encoder + goal decoder + trajectory decoder, less the 6 scene input channels of
+  # the encoder's first 3x3 conv (6 x 9 x 32 weights) that a trajectory-only model lacks.
+  assert count(variables['params']) == 286_784 - 6 * 9 * 32 + 915_410 + 929_200
+  assert count(bbox['params']) == 173_970
+
+
+def test_beats_constant_velocity_on_real_test_windows(jaad_root, tmp_path):
+  common = ['--data-root', str(jaad_root), '--split', 'test', '--subset', '24',
+            '--subset-seed', '1', '--batch-size', '8']
+  assert evaluate.main(['--checkpoint', str(RELEASED), '--nll-samples', '0',
+                        '--output', str(tmp_path / 'model')] + common) == 0
+  assert evaluate.main(['--baseline', 'cv', '--dataset', 'jaad', '--output',
+                        str(tmp_path / 'cv')] + common) == 0
+  model = json.loads((tmp_path / 'model.json').read_text())['metrics']
+  cv = json.loads((tmp_path / 'cv.json').read_text())['metrics']
+  assert model['num_windows'] == cv['num_windows'] == 24
+  assert model['cmse'] < cv['cmse'] and model['mse_45'] < cv['mse_45'], (model, cv)
+
+
+def test_predict_cli_on_a_walking_track(tmp_path):
+  boxes = [[900 + 6 * t, 600, 950 + 6 * t, 720] for t in range(15)]
+  tracks = tmp_path / 'tracks.json'
+  tracks.write_text(json.dumps({'image_size': [1080, 1920],
+                                'tracks': [{'id': 'walker', 'boxes': boxes}]}))
+  out = tmp_path / 'preds.json'
+  assert predict.main(['--checkpoint', str(RELEASED), '--input', str(tracks), '--output',
+                       str(out), '--batch-size', '1']) == 0
+  future = np.asarray(json.loads(out.read_text())['predictions'][0]['boxes'])
+  assert future.shape == (20, 45, 4) and np.isfinite(future).all()
+  # Boxes stay where a pedestrian walking right at 6 px per frame could be in 1.5 s.
+  assert np.abs(future[:, -1, 0] - boxes[-1][0]).max() < 600
