@@ -355,8 +355,8 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     scale = predictor.scale if predictor else float(config.data.scale if config else 1.0)
     try:
       records = None
+      source, _ = input_pipeline.open_split(data_dir, name, args.split)
       if args.subset is not None:
-        source, _ = input_pipeline.open_split(data_dir, name, args.split)
         records = random_subset(len(source), args.subset, args.subset_seed)
       dataset = input_pipeline.create_dataset(
           data_dir, name, args.split, batch_size=args.batch_size, scale=scale, train=False,
@@ -364,12 +364,14 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     except (input_pipeline.DatasetNotFoundError, ValueError) as e:
       raise EvaluationError(f'--data-dir: {e}') from None
     batches = limit_windows(dataset, args.max_windows)
-    total_windows = args.max_windows if records is None else len(records)
+    total_windows = len(source) if records is None else len(records)
+    if args.max_windows is not None:
+      total_windows = min(total_windows, args.max_windows)
     settings['source'] = str(data_dir)
   if records is not None and args.subset is not None:
     settings.update(subset=args.subset, subset_seed=args.subset_seed,
                     subset_records=[int(i) for i in records])
-  total = None if total_windows is None else math.ceil(total_windows / args.batch_size)
+  total = math.ceil(total_windows / args.batch_size)
   result = evaluate_batches(batches, predict_batch, num_samples=num_samples,
                             ttst=not args.no_ttst, nll_samples=nll_samples, total=total)
   write_results(prefix, method, result, settings)
