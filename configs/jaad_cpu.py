@@ -1,4 +1,4 @@
-"""JAAD, trajectory only at scale 1/16: two epochs (2 x 2,123 steps of 8), ~1 h on 2 CPU cores.
+"""JAAD, trajectory only at scale 1/16: two epochs (2 x 2,123 steps of 8), ~2 h on 2 CPU cores.
 
 Compared with the authors' recipe: no scene (the ConvNeXt trunk dominates CPU cost), real
 batches of 8 instead of accumulation, Adam 1e-3 with warm-up and clipping, divided by 5 after
