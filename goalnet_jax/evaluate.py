@@ -10,8 +10,8 @@ Command line::
   python -m goalnet_jax.evaluate --baseline cv --dataset jaad --data-root data/JAAD --split test
 
 It prints one row of Table 2 (MSE 0.5/1.0/1.5 s, C_MSE, CF_MSE, NLL; SPEC §7) and writes it to
-``PREFIX.json`` and ``PREFIX.md`` (default prefix: ``<checkpoint>/eval_<split>`` or
-``eval_cv_<split>``).
+``PREFIX.json`` and ``PREFIX.md`` (default prefix: ``<checkpoint>/eval_<split>``, or
+``results/eval_cv_<split>`` in the current directory for the baseline).
 
 ``--subset N`` scores N windows drawn at random without replacement (``--subset-seed``; the
 record indices are written to the JSON), for numbers on a representative sample of a split that
@@ -318,7 +318,7 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
   if predictor is None:
     method, predict_batch, num_samples, nll_samples = 'Constant velocity', \
         constant_velocity_batch, 1, 0
-    prefix = args.output or f'eval_cv_{args.split}'
+    prefix = args.output or f'results/eval_cv_{args.split}'
   else:
     method = f'GoalNet ({predictor.model.scene}, {"TTST" if predictor.ttst else "no TTST"})'
     predict_batch = model_batch_fn(predictor, args.seed, args.decode_chunk)

@@ -97,6 +97,15 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
   assert '--checkpoint' in lines[0] and '--data-root' in lines[1] and 'missing' in lines[2]
 
 
+def test_baseline_results_go_to_a_results_folder_by_default(tmp_path, monkeypatch):
+  # Outputs never land next to the sources of the directory the command runs in.
+  monkeypatch.chdir(tmp_path)
+  assert evaluate.main(['--baseline', 'cv', '--dataset', 'synthetic', '--max-windows', '4']) == 0
+  assert sorted(p.name for p in tmp_path.iterdir()) == ['results']
+  assert sorted(p.name for p in (tmp_path / 'results').iterdir()) == [
+      'eval_cv_test.json', 'eval_cv_test.md']
+
+
 def test_records_and_annotations_agree(tmp_path):
   from data_prep import build, synthetic
   build.build('synthetic', data_dir=tmp_path / 'tfds', size=2, scale=1 / 16,
