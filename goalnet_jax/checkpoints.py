@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import pathlib
 import shutil
 import sys
@@ -110,10 +111,31 @@ def _find_workdir(path: pathlib.Path) -> pathlib.Path:
                         '(expected a training workdir or a checkpoint folder inside one)')
 
 
+class _DropReadOnlyNotice(logging.Filter):
+  """Drops Orbax's "Given directory is read only=..." warning, which every read-only manager
+  logs: loading a model never writes, so there is nothing for the user to act on."""
+
+  def filter(self, record: logging.LogRecord) -> bool:
+    return not str(record.msg).startswith('Given directory is read only')
+
+
+def _read_only_manager(directory: pathlib.Path) -> ocp.CheckpointManager:
+  """A CheckpointManager that only reads ``directory``, opened without Orbax's warnings."""
+  # save_interval_steps=0 and create=False are what read_only forces anyway; setting them here
+  # spares the "read_only=True, setting ..." warnings.
+  options = ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False)
+  notice = _DropReadOnlyNotice()
+  orbax_logger = logging.getLogger('absl')  # Orbax logs through absl.logging
+  orbax_logger.addFilter(notice)
+  try:
+    return ocp.CheckpointManager(directory.absolute(), options=options)
+  finally:
+    orbax_logger.removeFilter(notice)
+
+
 def _restore_variables(directory: pathlib.Path, step: int | None) -> dict[str, Any]:
   """Model variables from a best/ or bbox/ (``variables``) or checkpoints/ (``state``) folder."""
-  with ocp.CheckpointManager(directory.absolute(),
-                             options=ocp.CheckpointManagerOptions(read_only=True)) as mngr:
+  with _read_only_manager(directory) as mngr:
     if step is None:
       step = mngr.best_step() if directory.name != PERIODIC_DIR else mngr.latest_step()
       step = mngr.latest_step() if step is None else step
@@ -155,8 +177,7 @@ def load_for_inference(path: str | pathlib.Path
 
 
 def _latest_meta(directory: pathlib.Path) -> tuple[int, dict[str, Any]]:
-  with ocp.CheckpointManager(directory.absolute(),
-                             options=ocp.CheckpointManagerOptions(read_only=True)) as mngr:
+  with _read_only_manager(directory) as mngr:
     step = mngr.best_step()
     step = mngr.latest_step() if step is None else step
     if step is None:

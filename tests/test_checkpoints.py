@@ -1,9 +1,15 @@
-"""Exporting the inference part of a training workdir."""
+"""Exporting the inference part of a workdir; loading one from a read-only folder quietly."""
 
 from __future__ import annotations
 
+import logging
+import os
+import shutil
+import stat
+
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 
 from goalnet_jax import checkpoints
 from helpers import make_workdir
@@ -26,3 +32,27 @@ def test_export_keeps_the_model_and_drops_training_state(tmp_path, capsys):
   # An existing destination is never overwritten.
   assert checkpoints.main(['export', str(source), str(dest)]) == 2
   assert 'already exists' in capsys.readouterr().err
+
+
+def test_loading_a_read_only_checkpoint_logs_no_orbax_warnings(tmp_path, caplog, capfd):
+  source = make_workdir(tmp_path / 'run')
+  shared = tmp_path / 'shared' / 'model'
+  shutil.copytree(source, shared)
+  for path in (shared, *shared.rglob('*')):
+    os.chmod(path, path.stat().st_mode & ~(stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH))
+  warnings = lambda: [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+  caplog.set_level(logging.WARNING)
+  # What the check would catch: a plain read-only Orbax manager warns.
+  with ocp.CheckpointManager(shared / checkpoints.BEST_DIR,
+                             options=ocp.CheckpointManagerOptions(read_only=True)):
+    pass
+  assert any(m.startswith('Given directory is read only') for m in warnings()), warnings()
+  caplog.clear()
+  capfd.readouterr()
+  _, variables, bbox = checkpoints.load_for_inference(shared)
+  printed = capfd.readouterr()
+  assert not warnings()
+  assert 'read only' not in printed.out + printed.err
+  assert 'read_only' not in printed.out + printed.err
+  _, want_variables, want_bbox = checkpoints.load_for_inference(source)
+  jax.tree.map(np.testing.assert_array_equal, (variables, bbox), (want_variables, want_bbox))
