@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import functools
 import itertools
-import json
 import math
 import os
 import pathlib
@@ -45,16 +44,15 @@ from goalnet_jax import heatmaps
 from goalnet_jax import losses
 from goalnet_jax import metrics as metrics_lib
 from goalnet_jax import parallel
+from goalnet_jax import train_bbox
+# Shared with train_bbox; imported by name so that train.TrainingError etc. keep working.
+from goalnet_jax.training_common import MetricsWriter, TrainingError, ensure_dataset
 
 NUM_OBSERVED = 15
 NUM_FUTURE = 45
 FROZEN = 'frozen'
 TRAINABLE = 'trainable'
 FROZEN_MODULES = ('trunk',)
-
-
-class TrainingError(Exception):
-  """A run that cannot go on (non-finite loss, bad configuration); the message says why."""
 
 
 @flax.struct.dataclass
@@ -339,21 +337,6 @@ def _jitted(fn, model, config: ml_collections.FrozenConfigDict, mesh, returns_st
 # -------------------------------------------------------------------------------------- data
 
 
-def ensure_dataset(config: ml_collections.ConfigDict) -> None:
-  """Builds the synthetic dataset when it is missing and ``data.build_if_missing`` is set."""
-  from data_prep import build
-  if build.dataset_exists(config.data.data_dir, config.data.name):
-    return
-  if not config.data.build_if_missing:
-    raise TrainingError(f'dataset {config.data.name!r} not found in {config.data.data_dir!r}: '
-                        'build it first (python -m data_prep.build)')
-  if jax.process_index() == 0:
-    build.build(config.data.name, data_dir=config.data.data_dir, scale=config.data.scale)
-  if jax.process_count() > 1:
-    from jax.experimental import multihost_utils
-    multihost_utils.sync_global_devices('dataset built')
-
-
 def train_batches(config: ml_collections.ConfigDict, epoch: int) -> Iterable[dict]:
   """One epoch of this process's training batches; the order depends on (seed, epoch) only."""
   from goalnet_jax import input_pipeline
@@ -414,33 +397,6 @@ def evaluate(state: TrainState, eval_fn, config: ml_collections.ConfigDict, mesh
 
 
 # ----------------------------------------------------------------------------------- logging
-
-
-class MetricsWriter:
-  """Appends JSON lines to workdir/metrics.jsonl (process 0) and TensorBoard when available."""
-
-  def __init__(self, workdir: pathlib.Path):
-    self._active = jax.process_index() == 0
-    self._path = workdir / checkpoints.METRICS_FILE
-    self._tensorboard = None
-    if self._active:
-      try:
-        from tensorboardX import SummaryWriter
-      except ImportError:
-        SummaryWriter = None
-      if SummaryWriter is not None:
-        self._tensorboard = SummaryWriter(str(workdir / 'tensorboard'))
-
-  def write(self, step: int, values: dict[str, Any]) -> None:
-    if not self._active:
-      return
-    with self._path.open('a') as f:
-      f.write(json.dumps({'step': step, **values}) + '\n')
-    if self._tensorboard is not None:
-      for key, value in values.items():
-        if isinstance(value, (int, float)) and key != 'epoch':
-          self._tensorboard.add_scalar(key, value, step)
-      self._tensorboard.flush()
 
 
 def _check_finite(value: float, step: int, workdir: pathlib.Path) -> None:
@@ -574,7 +530,6 @@ def model_variables(state: TrainState) -> dict[str, Any]:
 
 def run(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[str, float]:
   """Trains the stage(s) of ``config.stage`` ('all': GoalNet then the bbox module)."""
-  from goalnet_jax import train_bbox
   if config.stage not in STAGES:
     raise TrainingError(f'config.stage: {config.stage!r} is not one of {STAGES}')
   results = {}

@@ -26,6 +26,7 @@ from goalnet_jax import checkpoints
 from goalnet_jax import losses
 from goalnet_jax import metrics as metrics_lib
 from goalnet_jax import models
+from goalnet_jax import training_common
 
 NUM_OBSERVED = 15
 
@@ -104,16 +105,16 @@ def make_eval_fn(model: models.BBoxWH, beta: float):
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike
                        ) -> dict[str, float]:
   """Trains the bbox module per ``config.bbox``; returns the best validation metrics."""
-  from goalnet_jax import train
   workdir = pathlib.Path(workdir)
   if jax.process_index() == 0:
     checkpoints.save_config(config, workdir)
-  train.ensure_dataset(config)
+  training_common.ensure_dataset(config)
   batch_size = config.bbox.batch_size
   x, y = inputs_and_targets(jnp.asarray(load_boxes(config, config.data.train_split)))
   if x.shape[0] < batch_size:
-    raise train.TrainingError(f'split {config.data.train_split!r} has {x.shape[0]} windows, '
-                              f'fewer than one bbox batch ({batch_size})')
+    raise training_common.TrainingError(
+        f'split {config.data.train_split!r} has {x.shape[0]} windows, fewer than one bbox batch '
+        f'({batch_size})')
   val_x, val_y = inputs_and_targets(jnp.asarray(load_boxes(config, config.data.eval_split)))
   model = models.BBoxWH()
   beta = config.bbox.smooth_l1_beta
@@ -123,7 +124,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   opt_state = tx.init(params)
   epoch_fn = make_epoch_fn(model, tx, batch_size, beta)
   eval_fn = make_eval_fn(model, beta)
-  writer = train.MetricsWriter(workdir)
+  writer = training_common.MetricsWriter(workdir)
   mngr = checkpoints.manager(workdir / checkpoints.BBOX_DIR, max_to_keep=1,
                              best_metric='val_loss', async_save=config.train.async_checkpointing)
   best: dict[str, Any] = {}
@@ -139,8 +140,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         continue
       loss = float(loss)
       if not np.isfinite(loss):
-        raise train.TrainingError(f'non-finite bbox loss ({loss}) in epoch {epoch + 1}; the '
-                                  f'best checkpoint so far is in {workdir / checkpoints.BBOX_DIR}')
+        raise training_common.TrainingError(
+            f'non-finite bbox loss ({loss}) in epoch {epoch + 1}; the best checkpoint so far is '
+            f'in {workdir / checkpoints.BBOX_DIR}')
       values = {k: float(v) for k, v in eval_fn(params, val_x, val_y).items()}
       bar.set_postfix(loss=f'{loss:.3f}', val_loss=f'{values["val_loss"]:.3f}')
       writer.write(epoch + 1, {'stage': 'bbox', 'epoch': epoch, 'train_loss': loss,

@@ -6,6 +6,7 @@ eval steps compile once per session (``train.make_train_step`` caches on the con
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from goalnet_jax import checkpoints
 from goalnet_jax import parallel
 from goalnet_jax import train
 from goalnet_jax import train_bbox
+from goalnet_jax import training_common
 from tests.conftest import REPO_ROOT
 
 
@@ -211,3 +213,15 @@ def test_bbox_stage_trains_with_early_dropout(data_dir, tmp_path):
   assert len(lines) == 6 and lines[-1]['val_loss'] < lines[0]['val_loss']
   assert best['bbox_val_loss'] == min(l['val_loss'] for l in lines)
   assert (tmp_path / checkpoints.BBOX_DIR).is_dir()
+
+
+def test_the_bbox_stage_does_not_import_the_goalnet_trainer():
+  # train runs train_bbox (stage 'all'); what both need lives in training_common.
+  tree = ast.parse((REPO_ROOT / 'goalnet_jax' / 'train_bbox.py').read_text())
+  imported = {alias.name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)
+              for alias in node.names if node.module == 'goalnet_jax'}
+  imported |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+  assert 'train' not in imported and 'goalnet_jax.train' not in imported, imported
+  # The names callers know from train stay there.
+  assert train.TrainingError is training_common.TrainingError
+  assert train.MetricsWriter is training_common.MetricsWriter
