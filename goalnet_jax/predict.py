@@ -4,7 +4,10 @@
 trajectories and K box trajectories, all in original pixels. The encoder and the goal decoder
 run once per batch; the K trajectory decodes are one batched call over N * K (features repeated
 K times), or ``K / decode_chunk`` such calls under ``lax.map`` to bound memory for large K
-(e.g. the 2,000 samples of the KDE-NLL).
+(e.g. the 2,000 samples of the KDE-NLL). ``goal_logits_fn`` runs the encoder and the goal
+decoder alone (``Predictor.goal_heatmap``: the step-45 goal probabilities, for pictures).
+
+Tracks whose observed boxes all lie outside the image are an input error (``tracks_outside_image``).
 
 Boxes come from the bbox module when the checkpoint has one; otherwise every predicted box keeps
 the last observed width and height around the predicted centre.
@@ -61,6 +64,31 @@ def _repeat(x: jax.Array, k: int) -> jax.Array:
   return jnp.repeat(x, k, axis=0)
 
 
+def _encode(model: models.GoalNet, variables: Any, obs_boxes: jax.Array,
+            scene: jax.Array | None, *, scale: float, canvas: tuple[int, int]
+            ) -> tuple[list[jax.Array], jax.Array]:
+  """Encoder features and (N, H, W, 45) goal logits of (N, 15, 4) float32 observed boxes."""
+  obs_maps = heatmaps.distance_maps(metrics.box_centers(obs_boxes) * scale, *canvas,
+                                    geometry.template_side(scale))
+  image = None if scene is None else scene.astype(jnp.float32) / 255.0
+  apply = functools.partial(model.apply, variables)
+  features = apply(apply(obs_maps, image, method=models.GoalNet.encoder_input),
+                   method=models.GoalNet.encode)
+  return features, apply(features, method=models.GoalNet.decode_goal)
+
+
+@functools.partial(jax.jit, static_argnames=('model', 'scale', 'canvas'))
+def goal_logits_fn(model: models.GoalNet, variables: Any, obs_boxes: jax.Array,
+                   scene: jax.Array | None, *, scale: float, canvas: tuple[int, int]
+                   ) -> jax.Array:
+  """(N, H, W, 45) goal-decoder logits on the heatmap canvas (arguments as ``predict_fn``).
+
+  ``[..., -1]`` is the step-45 map that ``predict_fn`` samples the goals from.
+  """
+  return _encode(model, variables, obs_boxes.astype(jnp.float32), scene, scale=scale,
+                 canvas=canvas)[1]
+
+
 @functools.partial(jax.jit, static_argnames=('model', 'num_samples', 'ttst', 'scale', 'canvas',
                                              'decode_chunk'))
 def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None,
@@ -95,12 +123,8 @@ def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None
     raise ValueError(f'decode_chunk={chunk} must divide num_samples={num_samples}')
   obs_boxes = obs_boxes.astype(jnp.float32)
   obs_centers = metrics.box_centers(obs_boxes)  # (N, 15, 2) original pixels
-  obs_maps = heatmaps.distance_maps(obs_centers * scale, height, width, side)
-  image = None if scene is None else scene.astype(jnp.float32) / 255.0
+  features, goal_logits = _encode(model, variables, obs_boxes, scene, scale=scale, canvas=canvas)
   apply = functools.partial(model.apply, variables)
-  features = apply(apply(obs_maps, image, method=models.GoalNet.encoder_input),
-                   method=models.GoalNet.encode)
-  goal_logits = apply(features, method=models.GoalNet.decode_goal)
   goals = sampling.goals(keys, goal_logits[..., -1], num_samples, ttst=ttst)  # (N, K, 2)
 
   def decode(chunk_goals: jax.Array) -> jax.Array:
@@ -200,8 +224,7 @@ class Predictor:
       self._rng, rng = jax.random.split(self._rng)
     n = len(obs_boxes)
     keys = rng if rng.shape == (n,) else jax.random.split(rng, n)
-    if self.uses_scene and scenes is None:
-      raise ValueError(f'this model uses the scene (scene={self.model.scene!r}): pass scenes')
+    self._check_inputs(obs_boxes, scenes, image_size)
     out = predict_fn(self.model, self.variables, self.bbox_variables, jnp.asarray(obs_boxes),
                      None if not self.uses_scene else jnp.asarray(scenes), keys,
                      num_samples=num_samples or self.num_samples,
@@ -209,6 +232,26 @@ class Predictor:
                      scale=self.scale, canvas=self.canvas(image_size),
                      decode_chunk=decode_chunk or self.decode_chunk)
     return jax.tree_util.tree_map(np.asarray, out)
+
+  def goal_heatmap(self, obs_boxes: np.ndarray, scenes: np.ndarray | None = None, *,
+                   image_size: Sequence[int] | None = None) -> np.ndarray:
+    """(N, H, W) float32 step-45 goal probabilities on the heatmap canvas: the sigmoid of the
+    goal decoder's last map, which the goals are sampled from (arguments as ``__call__``)."""
+    self._check_inputs(obs_boxes, scenes, image_size)
+    logits = goal_logits_fn(self.model, self.variables, jnp.asarray(obs_boxes),
+                            None if not self.uses_scene else jnp.asarray(scenes),
+                            scale=self.scale, canvas=self.canvas(image_size))
+    return np.asarray(jax.nn.sigmoid(logits[..., -1]))
+
+  def _check_inputs(self, obs_boxes: np.ndarray, scenes: np.ndarray | None,
+                    image_size: Sequence[int] | None) -> None:
+    """ValueError naming what the model cannot predict from."""
+    if self.uses_scene and scenes is None:
+      raise ValueError(f'this model uses the scene (scene={self.model.scene!r}): pass scenes')
+    size = self.image_size if image_size is None else image_size
+    outside = np.flatnonzero(tracks_outside_image(obs_boxes, size))
+    if outside.size:
+      raise ValueError(f'obs_boxes[{outside[0]}]: {_outside_image_message(size)}')
 
 
 # --- Input file ----------------------------------------------------------------------------
@@ -220,6 +263,22 @@ def _number(value: Any, field: str) -> float:
   if not math.isfinite(value):
     raise PredictInputError(f'{field}: expected a finite number, got {value}')
   return float(value)
+
+
+def tracks_outside_image(obs_boxes: np.ndarray, image_size: Sequence[int]) -> np.ndarray:
+  """(N,) bool: the tracks of (N, 15, 4) observed boxes that all lie wholly outside the image.
+
+  ``image_size`` is (height, width); the image is ``[0, width] x [0, height]``. The distance
+  maps of such a track hold no position inside the canvas, so its futures would mean nothing.
+  """
+  height, width = image_size
+  x1, y1, x2, y2 = np.moveaxis(np.asarray(obs_boxes, np.float64), -1, 0)
+  return ((x2 < 0) | (x1 > width) | (y2 < 0) | (y1 > height)).all(axis=-1)
+
+
+def _outside_image_message(image_size: Sequence[int]) -> str:
+  height, width = image_size
+  return f'all {OBSERVED_STEPS} observed boxes lie outside the {width}x{height} image'
 
 
 def _box(value: Any, field: str) -> list[float]:
@@ -266,6 +325,8 @@ def parse_tracks(data: Any, *, need_scene: bool, base_dir: pathlib.Path
       got = len(track_boxes) if isinstance(track_boxes, list) else json.dumps(track_boxes)
       raise PredictInputError(f'{field}.boxes: expected {OBSERVED_STEPS} boxes, got {got}')
     boxes.append([_box(b, f'{field}.boxes[{t}]') for t, b in enumerate(track_boxes)])
+    if tracks_outside_image(np.asarray(boxes[-1])[None], size)[0]:
+      raise PredictInputError(f'{field}.boxes: {_outside_image_message(size)}')
     ids.append(track.get('id', n))
     scene = track.get('scene')
     if scene is None:

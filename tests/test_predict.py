@@ -110,6 +110,10 @@ def _bad(data_edit):
      'tracks[2].boxes[0]: inverted'),
     (lambda d: d['tracks'][0]['boxes'].__setitem__(4, [1, 2, 3]), 'tracks[0].boxes[4]'),
     (lambda d: d['tracks'][2].pop('boxes'), 'tracks[2].boxes: missing field'),
+    (lambda d: d['tracks'][2].__setitem__('boxes', [[1e30, 1e30, 2e30, 2e30]] * 15),
+     'tracks[2].boxes: all 15 observed boxes lie outside the 1920x1080 image'),
+    (lambda d: d['tracks'][1].__setitem__('boxes', [[-90, 10, -30, 20]] * 15),
+     'tracks[1].boxes: all 15 observed boxes lie outside'),
     (lambda d: d.pop('image_size'), 'image_size: missing field'),
     (lambda d: d.__setitem__('image_size', [1080]), 'image_size: expected'),
     (lambda d: d.__setitem__('tracks', []), 'tracks: expected a non-empty list'),
@@ -119,6 +123,42 @@ def test_bad_input_names_the_field(edit, field):
     predict.parse_tracks(_bad(edit), need_scene=False, base_dir=pathlib.Path('.'))
   message = str(info.value)
   assert field in message and '\n' not in message
+
+
+def test_tracks_partly_in_the_image_are_predicted(predictor):
+  # Walking out of the frame: the first observed box still overlaps the image.
+  obs = walking_tracks(3)
+  obs[1] += [1000.0, 0.0, 1000.0, 0.0]
+  assert predict.tracks_outside_image(obs, IMAGE_SIZE).tolist() == [False, False, False]
+  data = _track_json(obs)
+  predict.parse_tracks(data, need_scene=False, base_dir=pathlib.Path('.'))
+  assert predictor(obs, rng=jax.random.key(0))['boxes'].shape == (3, 4, 45, 4)
+
+
+def test_python_api_rejects_tracks_outside_the_image(predictor):
+  obs = walking_tracks(3)
+  obs[2] = 1e30
+  for call in (predictor, predictor.goal_heatmap):
+    with pytest.raises(ValueError, match=r'^obs_boxes\[2\]: all 15 observed boxes lie outside '
+                                         r'the 1920x1080 image$'):
+      call(obs)
+  # The image size of the call, not the training frames', decides.
+  obs = walking_tracks(1) + 1000.0
+  with pytest.raises(ValueError, match='outside the 960x540 image'):
+    predictor(obs, image_size=(540, 960))
+
+
+def test_goal_heatmap_is_the_step_45_goal_map(predictor):
+  obs = walking_tracks(3)
+  heatmap = predictor.goal_heatmap(obs)
+  assert heatmap.shape == (3, *CANVAS) and heatmap.dtype == np.float32
+  assert (heatmap > 0).all() and (heatmap < 1).all()
+  logits = predict.goal_logits_fn(predictor.model, predictor.variables, jnp.asarray(obs), None,
+                                  scale=SCALE, canvas=CANVAS)
+  assert logits.shape == (3, *CANVAS, 45)
+  np.testing.assert_allclose(heatmap, jax.nn.sigmoid(logits[..., -1]), rtol=1e-6)
+  # A track's map does not depend on the other tracks of the batch.
+  np.testing.assert_allclose(predictor.goal_heatmap(obs[1:2])[0], heatmap[1], atol=1e-6)
 
 
 def test_scene_required_and_cli_error_exit(workdir, tmp_path, capsys):
