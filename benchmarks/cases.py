@@ -105,12 +105,10 @@ def _case_fields(module: str, scale_name: str, batch: int, dtype: str,
 def cached_train_step(config, model):
   """Train step from cached trunk output: ``train.train_step``'s loss and optimizer, with the
   forward pass of ``trunk_cache.apply_cached`` (batch key ``trunk`` instead of ``scene``)."""
-  height, width = train.canvas_size(config)
-  side = geometry.template_side(config.data.scale)
   tx = train.make_optimizer(config)
 
   def step(state: train.TrainState, batch):
-    obs_maps, goal_map, targets = train.render_inputs(batch['centers'], height, width, side)
+    obs_maps, goal_map, targets = train.render_batch(batch['centers'], config)
 
     def loss_fn(params):
       goal_logits, traj_logits = model.apply({'params': params}, batch['trunk'], obs_maps,

@@ -13,6 +13,11 @@ Keys:
   data.build_if_missing: build the synthetic dataset when it is absent (demo only).
   data.eval_split: split used for validation, the learning-rate plateau and best checkpoint.
   data.max_eval_examples: validate on the first N windows of eval_split (-1: all).
+  heatmap.sigma / heatmap.window: the Gaussian training targets' standard deviation and odd
+    window side, in canvas cells (the authors': 4 and 31 at scale 0.25); with heatmap.physical
+    they are cells of the scale-0.25 canvas, scaled by data.scale / 0.25 (same size in original
+    pixels at every scale). heatmap.target_mode: 'official' (centre rounded to a cell) or
+    'subpixel' (centred on the exact point).
   model.*: the fields of ``goalnet_jax.models.GoalNet``; model.dtype is 'float32' or 'bfloat16'.
   init.trunk_weights: ConvNeXt-T weights for scene='features' (converted torchvision file).
   train.batch_size: global windows per step; train.grad_accum_steps: steps per update.
@@ -24,6 +29,10 @@ Keys:
   train.log_every / checkpoint_every: in steps; train.max_to_keep: periodic checkpoints kept.
   train.eval_every: also validate every N steps within an epoch (0: at epoch ends only); for
     learning curves and the best checkpoint, the plateau schedule still steps once per epoch.
+  train.score_every: every N steps (0: never), also score the benchmark's way on a fixed seeded
+    subset of eval_split: best of train.score_samples with TTST, C_MSE and CF_MSE
+    (train.score_windows windows drawn with seed train.score_seed; the same numbers as
+    ``evaluate --split val --subset N --subset-seed S`` on those weights).
   train.eval_batch_size / async_checkpointing.
   bbox.*: the bbox stage (Adam lr, batch, epochs, SmoothL1 beta, early-dropout p0 and epochs).
 """
@@ -53,6 +62,12 @@ def get_config() -> ml_collections.ConfigDict:
   config.data.train_split = 'train'
   config.data.eval_split = 'val'
   config.data.max_eval_examples = -1
+
+  config.heatmap = ml_collections.ConfigDict()
+  config.heatmap.sigma = 4.0
+  config.heatmap.window = 31
+  config.heatmap.physical = False
+  config.heatmap.target_mode = 'official'
 
   config.model = ml_collections.ConfigDict()
   config.model.scene = 'features'
@@ -85,6 +100,10 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.log_every = 50
   config.train.checkpoint_every = 5000
   config.train.eval_every = 0
+  config.train.score_every = 0
+  config.train.score_windows = 300
+  config.train.score_seed = 0
+  config.train.score_samples = 20
   config.train.max_to_keep = 2
   config.train.eval_batch_size = 8
   config.train.async_checkpointing = True

@@ -86,7 +86,7 @@ def _nll_sum(pred_bbox: np.ndarray, gt_bbox: np.ndarray, mask: np.ndarray):
 
 def evaluate_batches(batches: Iterable[Batch], predict_batch: PredictBatch, *,
                      num_samples: int, ttst: bool = True, nll_samples: int = 0,
-                     total: int | None = None) -> dict[str, float]:
+                     total: int | None = None, leave: bool = True) -> dict[str, float]:
   """Table 2 metrics over batches.
 
   Args:
@@ -98,6 +98,7 @@ def evaluate_batches(batches: Iterable[Batch], predict_batch: PredictBatch, *,
     ttst: passed to ``predict_batch`` for the best-of-K draws.
     nll_samples: futures per window for the KDE-NLL (0: no NLL).
     total: number of batches, for the progress bar.
+    leave: keep the progress bar on screen when done.
 
   Returns:
     Means over the valid windows of ``metrics.TRAJECTORY_METRICS`` (+ ``kde_nll``) and
@@ -106,7 +107,7 @@ def evaluate_batches(batches: Iterable[Batch], predict_batch: PredictBatch, *,
   sums: dict[str, float] = {}
   count = 0
   for batch in tqdm.tqdm(batches, total=total, desc='evaluate', unit='batch',
-                         dynamic_ncols=True):
+                         dynamic_ncols=True, leave=leave):
     mask = np.asarray(batch['mask'], bool)
     gt = np.asarray(batch['boxes'][:, OBSERVED_STEPS:])
     parts = [_trajectory_sums(jnp.asarray(predict_batch(batch, num_samples, ttst, 0)),

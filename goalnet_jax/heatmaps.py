@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 
 MODES = ('official', 'subpixel')
+# The authors' target sigma (4) and window (31) are in cells of the scale-0.25 canvas.
+AUTHORS_SCALE = 0.25
 
 
 def _check_mode(mode: str) -> None:
@@ -100,6 +102,26 @@ def gaussian_maps(points: jax.Array, height: int, width: int, *, sigma: float = 
   gx = profile(width, 0)  # (N, W, T)
   gy = profile(height, 1)  # (N, H, T)
   return gy[:, :, None, :] * gx[:, None, :, :]
+
+
+def target_size(sigma: float, kernel_size: int, scale: float, *, physical: bool
+                ) -> tuple[float, int]:
+  """Gaussian-target sigma and window side (in cells of the canvas at ``scale``).
+
+  With ``physical``, ``sigma`` and ``kernel_size`` are read as cells of the authors'
+  scale-0.25 canvas and scaled by ``scale / 0.25``, so the target covers the same original
+  pixels at every scale (sigma 4 = 16 px; at scale 1/16 sigma 1 cell and a 7-cell window).
+  The window becomes the nearest odd side, at least 1. Without ``physical`` both are returned
+  as given (the authors' behaviour at any scale).
+  """
+  if kernel_size % 2 != 1:
+    raise ValueError(f'kernel_size must be odd, got {kernel_size}')
+  if not sigma > 0:
+    raise ValueError(f'sigma must be positive, got {sigma}')
+  if not physical:
+    return float(sigma), int(kernel_size)
+  factor = scale / AUTHORS_SCALE
+  return float(sigma) * factor, max(1, 2 * round((kernel_size * factor - 1) / 2) + 1)
 
 
 def soft_argmax(logits: jax.Array) -> jax.Array:

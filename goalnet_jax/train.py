@@ -84,7 +84,8 @@ def canvas_size(config: ml_collections.ConfigDict) -> tuple[int, int]:
   return geometry.padded_size(height, width, config.data.scale)
 
 
-def render_inputs(centers: jax.Array, height: int, width: int, side: int
+def render_inputs(centers: jax.Array, height: int, width: int, side: int, *,
+                  sigma: float = 4.0, kernel_size: int = 31, target_mode: str = 'official'
                   ) -> tuple[jax.Array, jax.Array, jax.Array]:
   """Observed maps, teacher-forced goal map and Gaussian targets of a batch.
 
@@ -92,6 +93,7 @@ def render_inputs(centers: jax.Array, height: int, width: int, side: int
     centers: (N, 60, 2) centres in heatmap pixels (15 observed, 45 future).
     height, width: canvas size.
     side: template side ``geometry.template_side(scale)``.
+    sigma, kernel_size, target_mode: the Gaussian targets (defaults: the authors').
 
   Returns:
     obs_maps (N, H, W, 15), goal_map (N, H, W, 1) (distance map of the step-45 centre) and
@@ -99,8 +101,25 @@ def render_inputs(centers: jax.Array, height: int, width: int, side: int
   """
   obs_maps = heatmaps.distance_maps(centers[:, :NUM_OBSERVED], height, width, side)
   goal_map = heatmaps.distance_maps(centers[:, -1:], height, width, side)
-  targets = heatmaps.gaussian_maps(centers[:, NUM_OBSERVED:], height, width)
+  targets = heatmaps.gaussian_maps(centers[:, NUM_OBSERVED:], height, width, sigma=sigma,
+                                   kernel_size=kernel_size, mode=target_mode)
   return obs_maps, goal_map, targets
+
+
+def target_options(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """``render_inputs`` keyword arguments for the Gaussian targets of ``config.heatmap``."""
+  sigma, kernel_size = heatmaps.target_size(
+      config.heatmap.sigma, config.heatmap.window, config.data.scale,
+      physical=config.heatmap.physical)
+  return {'sigma': sigma, 'kernel_size': kernel_size, 'target_mode': config.heatmap.target_mode}
+
+
+def render_batch(centers: jax.Array, config: ml_collections.ConfigDict
+                 ) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """``render_inputs`` on the configured canvas, template and targets."""
+  height, width = canvas_size(config)
+  return render_inputs(centers, height, width, geometry.template_side(config.data.scale),
+                       **target_options(config))
 
 
 def scene_input(batch: dict[str, jax.Array], with_scene: bool) -> jax.Array | None:
@@ -225,6 +244,25 @@ def _frozen(params: Any) -> Any:
   return {k: jax.lax.stop_gradient(v) if k in FROZEN_MODULES else v for k, v in params.items()}
 
 
+def train_loss(params: Any, state: TrainState, batch: dict[str, jax.Array], dropout_rng: jax.Array,
+               *, model, config: ml_collections.ConfigDict) -> tuple[jax.Array, Any]:
+  """The training loss of a batch (SPEC §5) and the model's updated collections.
+
+  Heatmaps are rendered from ``batch['centers']`` (``render_batch``), the trajectory decoder is
+  teacher-forced with the ground-truth goal, and the loss is (BCE(goal) + BCE(trajectory)) *
+  ``train.loss_scale``, averaged over the valid samples of ``batch['mask']``.
+  """
+  obs_maps, goal_map, targets = render_batch(batch['centers'], config)
+  scene = scene_input(batch, config.model.scene != 'none')
+  variables = {'params': _frozen(params), **state.model_state}
+  (goal_logits, traj_logits), new_model_state = model.apply(
+      variables, obs_maps, goal_map, scene, train=True, rngs={'dropout': dropout_rng},
+      mutable=list(state.model_state))
+  per_sample = losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
+                                              loss_scale=config.train.loss_scale)
+  return losses.masked_mean(per_sample, batch['mask']), new_model_state
+
+
 def train_step(state: TrainState, batch: dict[str, jax.Array], *, model,
                config: ml_collections.ConfigDict) -> tuple[TrainState, dict[str, jax.Array]]:
   """One optimizer step on a global batch; pure (jit it with ``make_train_step``).
@@ -237,22 +275,9 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], *, model,
   Returns:
     The new state and {'loss': scalar, 'grad_norm': scalar}.
   """
-  height, width = canvas_size(config)
-  side = geometry.template_side(config.data.scale)
-  obs_maps, goal_map, targets = render_inputs(batch['centers'], height, width, side)
-  scene = scene_input(batch, config.model.scene != 'none')
   rng, dropout_rng = jax.random.split(state.rng)
-
-  def loss_fn(params):
-    variables = {'params': _frozen(params), **state.model_state}
-    (goal_logits, traj_logits), new_model_state = model.apply(
-        variables, obs_maps, goal_map, scene, train=True, rngs={'dropout': dropout_rng},
-        mutable=list(state.model_state))
-    per_sample = losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
-                                                loss_scale=config.train.loss_scale)
-    return losses.masked_mean(per_sample, batch['mask']), new_model_state
-
-  (loss, new_model_state), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+  (loss, new_model_state), grads = jax.value_and_grad(train_loss, has_aux=True)(
+      state.params, state, batch, dropout_rng, model=model, config=config)
   tx = make_optimizer(config)
   updates, opt_state = tx.update(grads, state.opt_state, state.params)
   updates = jax.tree.map(lambda u: u * state.plateau_state.scale.astype(u.dtype), updates)
@@ -289,7 +314,7 @@ def eval_step(state: TrainState, batch: dict[str, jax.Array], *, model,
   """
   height, width = canvas_size(config)
   side = geometry.template_side(config.data.scale)
-  obs_maps, goal_map, targets = render_inputs(batch['centers'], height, width, side)
+  obs_maps, goal_map, targets = render_batch(batch['centers'], config)
   scene = scene_input(batch, config.model.scene != 'none')
   variables = {'params': state.params, **state.model_state}
   goal_logits, traj_logits, pred = model.apply(
@@ -396,6 +421,49 @@ def evaluate(state: TrainState, eval_fn, config: ml_collections.ConfigDict, mesh
   return {('val_loss' if k == 'loss' else k): float(v) / count for k, v in totals.items()}
 
 
+def score_batches(config: ml_collections.ConfigDict) -> list[dict]:
+  """The fixed seeded subset of eval_split that ``score`` predicts, in memory (all of it on
+  every process: scoring is a few hundred windows)."""
+  from goalnet_jax import evaluate as evaluate_lib
+  from goalnet_jax import input_pipeline
+  source, _ = input_pipeline.open_split(config.data.data_dir, config.data.name,
+                                        config.data.eval_split)
+  records = evaluate_lib.random_subset(len(source), config.train.score_windows,
+                                       config.train.score_seed)
+  return list(input_pipeline.create_dataset(
+      config.data.data_dir, config.data.name, config.data.eval_split,
+      batch_size=config.train.eval_batch_size, scale=config.data.scale, train=False,
+      with_scene=config.model.scene != 'none', records=records))
+
+
+def score(state: TrainState, model, config: ml_collections.ConfigDict, batches: list[dict]
+          ) -> dict[str, float]:
+  """Best of ``train.score_samples`` with TTST on the seeded subset, as the benchmark scores.
+
+  The numbers equal ``python -m goalnet_jax.evaluate --checkpoint W --split <eval_split>
+  --subset <score_windows> --subset-seed <score_seed> --num-samples <score_samples>`` on these
+  weights (same sampling keys); only the centre metrics are kept, since the bbox module is
+  trained after GoalNet.
+  """
+  from goalnet_jax import evaluate as evaluate_lib
+  from goalnet_jax import predict
+  # Each process predicts the whole subset from its own replica of the weights.
+  variables = jax.tree.map(lambda x: x.addressable_data(0), model_variables(state))
+  canvas = canvas_size(config)
+
+  def predict_batch(batch, num_samples, ttst, salt):
+    scene = jnp.asarray(batch['scene']) if config.model.scene != 'none' else None
+    keys = evaluate_lib.window_keys(0, salt, batch['index'])
+    return predict.predict_fn(model, variables, None, jnp.asarray(batch['boxes'][:, :NUM_OBSERVED]),
+                              scene, keys, num_samples=num_samples, ttst=ttst,
+                              scale=config.data.scale, canvas=canvas)['boxes']
+
+  result = evaluate_lib.evaluate_batches(batches, predict_batch,
+                                         num_samples=config.train.score_samples, ttst=True,
+                                         total=len(batches), leave=False)
+  return {'score_cmse': result['cmse'], 'score_cfmse': result['cfmse']}
+
+
 # ----------------------------------------------------------------------------------- logging
 
 
@@ -433,22 +501,46 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                              async_save=async_save)
   writer = MetricsWriter(workdir)
 
-  epoch, position, last_metrics = 0, 0, {}
+  epoch, position, last_metrics, train_seconds = 0, 0, {}, 0.0
   if periodic.latest_step() is not None:
     state, meta = checkpoints.restore(periodic, periodic.latest_step(), 'state', state)
     epoch, position, last_metrics = meta['epoch'], meta['position'], meta['metrics']
+    train_seconds = meta.get('train_seconds', 0.0)
   step = int(state.step)
   last_saved = step
   total_steps = config.train.num_train_steps
   out_of_steps = lambda: total_steps >= 0 and step >= total_steps
+  scoring = config.train.score_every > 0
+  scored = score_batches(config) if scoring else []
+  # Wall time spent in train steps (and data), summed over resumed runs; validation and
+  # scoring are not counted.
+  clock = time.perf_counter()
+
+  def train_time() -> float:
+    return train_seconds + time.perf_counter() - clock
+
+  def progress() -> dict[str, Any]:
+    return {'epoch': epoch, 'windows_seen': step * config.train.batch_size,
+            'train_hours': train_time() / 3600}
 
   def save_periodic() -> None:
     checkpoints.save(periodic, step, 'state', state,
-                     {'epoch': epoch, 'position': position, 'metrics': last_metrics})
+                     {'epoch': epoch, 'position': position, 'metrics': last_metrics,
+                      'train_seconds': train_time()})
+
+  def validate() -> dict[str, float]:
+    """Validation (and the benchmark score when due) with the train clock stopped."""
+    nonlocal train_seconds, clock
+    train_seconds = train_time()
+    metrics = evaluate(state, eval_fn, config, mesh)
+    if scoring and step % config.train.score_every == 0:
+      metrics |= score(state, model, config, scored)
+    clock = time.perf_counter()
+    return metrics
 
   def keep(metrics: dict[str, float]) -> None:
     """Logs validation metrics and keeps the weights if their C_MSE is the best so far."""
-    writer.write(step, {'epoch': epoch, **metrics})
+    writer.write(step, {**progress(), **metrics})
     if jax.process_index() == 0:
       tqdm.write(f'epoch {epoch + 1}, step {step}: ' + ', '.join(
           f'{k} {v:.4g}' for k, v in metrics.items()))
@@ -462,7 +554,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
       batches = itertools.islice(iter(train_batches(config, epoch)), position, None)
       bar = tqdm(batches, desc=f'epoch {epoch + 1}/{config.train.num_epochs}',
                  initial=position, total=epoch_steps, disable=jax.process_index() != 0, dynamic_ncols=True)
-      loss_sum, loss_count, tick = 0.0, 0, time.perf_counter()
+      loss_sum, loss_count, tick = 0.0, 0, train_time()
       for batch in bar:
         # Saving before a step (not after) never writes a step twice when the epoch ends here.
         if step % config.train.checkpoint_every == 0 and step > last_saved:
@@ -480,27 +572,28 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         if step % config.train.log_every == 0 or out_of_steps():
           mean_loss = float(loss_sum) / loss_count
           _check_finite(mean_loss, step, workdir)
-          rate = loss_count * config.train.batch_size / (time.perf_counter() - tick)
+          rate = loss_count * config.train.batch_size / (train_time() - tick)
           bar.set_postfix(loss=f'{mean_loss:.3f}', samples_per_s=f'{rate:.1f}')
-          writer.write(step, {'epoch': epoch, 'train_loss': mean_loss,
+          writer.write(step, {**progress(), 'train_loss': mean_loss,
                               'lr': current_learning_rate(config, state),
                               'grad_norm': float(step_metrics['grad_norm']),
                               'samples_per_s': rate})
-          loss_sum, loss_count, tick = 0.0, 0, time.perf_counter()
+          loss_sum, loss_count, tick = 0.0, 0, train_time()
         if out_of_steps():
           break
-        if (config.train.eval_every > 0 and step % config.train.eval_every == 0
-            and position < epoch_steps):
+        due = [every > 0 and step % every == 0 for every in
+               (config.train.eval_every, config.train.score_every)]
+        if any(due) and position < epoch_steps:
           # Mid-epoch validation only records (curves, best checkpoint): the plateau
           # schedule still steps once per epoch, so training is the same with or without it.
-          keep(evaluate(state, eval_fn, config, mesh) | {'lr': current_learning_rate(config, state)})
+          keep(validate() | {'lr': current_learning_rate(config, state)})
       bar.close()
       if loss_count:
         _check_finite(float(loss_sum) / loss_count, step, workdir)
       if position == 0:
         raise TrainingError(f'split {config.data.train_split!r} of {config.data.name!r} has '
                             f'fewer windows than one batch ({config.train.batch_size})')
-      last_metrics = evaluate(state, eval_fn, config, mesh)
+      last_metrics = validate()
       epoch_done = not out_of_steps()
       if epoch_done:
         # Only whole epochs step the plateau: stopping at num_train_steps and resuming later

@@ -127,3 +127,70 @@ def test_pool_pyramid_shapes_and_means():
   np.testing.assert_array_equal(pyramid[0], goal)
   expected = np.asarray(goal).reshape(2, H // 8, 8, W // 8, 8, 1).mean(axis=(2, 4))
   np.testing.assert_allclose(pyramid[3], expected, rtol=1e-5)
+
+
+# --- Targets of a physical size --------------------------------------------------------------
+
+
+@pytest.mark.parametrize('scale, expected', [(0.25, (4.0, 31)), (1 / 16, (1.0, 7)),
+                                             (1 / 32, (0.5, 3)), (0.5, (8.0, 61))])
+def test_physical_target_size_scales_sigma_and_window(scale, expected):
+  assert heatmaps.target_size(4.0, 31, scale, physical=True) == expected
+
+
+def test_target_size_without_physical_keeps_the_cells_and_checks_its_arguments():
+  assert heatmaps.target_size(4.0, 31, 1 / 16, physical=False) == (4.0, 31)
+  with pytest.raises(ValueError, match='odd'):
+    heatmaps.target_size(4.0, 30, 0.25, physical=True)
+  with pytest.raises(ValueError, match='sigma'):
+    heatmaps.target_size(0.0, 31, 0.25, physical=True)
+
+
+def test_configs_choose_their_targets():
+  from configs import jaad, jaad_cpu, jaad_cpu_authors
+  from goalnet_jax import train
+  assert train.target_options(jaad.get_config()) == {
+      'sigma': 4.0, 'kernel_size': 31, 'target_mode': 'official'}
+  assert train.target_options(jaad_cpu.get_config()) == {
+      'sigma': 1.0, 'kernel_size': 7, 'target_mode': 'subpixel'}
+  assert train.target_options(jaad_cpu_authors.get_config()) == {
+      'sigma': 4.0, 'kernel_size': 31, 'target_mode': 'official'}
+
+
+def _moments(maps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """Mass, centre of mass (x, y) and per-axis variance of (N, H, W, T) maps."""
+  maps = np.asarray(maps, np.float64)
+  mass = maps.sum(axis=(1, 2))
+  cols, rows = np.arange(maps.shape[2]), np.arange(maps.shape[1])
+  x = np.einsum('nhwt,w->nt', maps, cols) / mass
+  y = np.einsum('nhwt,h->nt', maps, rows) / mass
+  var_x = np.einsum('nhwt,nwt->nt', maps, (cols[None, :, None] - x[:, None]) ** 2) / mass
+  return mass, np.stack([x, y], -1), var_x
+
+
+def test_subpixel_targets_have_unit_mass_and_their_centre_on_the_point():
+  points = jnp.array([[[40.3, 30.7], [20.5, 12.25], [61.0, 33.0]]])
+  sigma, window = heatmaps.target_size(4.0, 31, 1 / 16, physical=True)
+  maps = heatmaps.gaussian_maps(points, H, W, sigma=sigma, kernel_size=window, mode='subpixel')
+  mass, centre, _ = _moments(maps)
+  np.testing.assert_allclose(mass, 1.0, rtol=1e-5)
+  # The 7-cell window is cut around the rounded point: a truncation bias of ~0.01 cells.
+  np.testing.assert_allclose(centre[0], points[0], atol=0.02)
+  official = heatmaps.gaussian_maps(points, H, W, sigma=sigma, kernel_size=window)
+  np.testing.assert_allclose(_moments(official)[1][0], np.round(points[0]), atol=1e-4)
+
+
+def test_physical_targets_cover_the_same_original_pixels_at_every_scale():
+  # One point in original pixels, rendered at two scales: the spread in original pixels agrees.
+  point = np.array([800.0, 500.0])
+  spreads = {}
+  for scale in (0.25, 1 / 16):
+    sigma, window = heatmaps.target_size(4.0, 31, scale, physical=True)
+    canvas = geometry.padded_size(1080, 1920, scale)
+    maps = heatmaps.gaussian_maps(jnp.asarray(point * scale)[None, None], *canvas, sigma=sigma,
+                                  kernel_size=window, mode='subpixel')
+    _, centre, var_x = _moments(maps)
+    np.testing.assert_allclose(centre[0, 0] / scale, point, atol=0.02 / scale)
+    spreads[scale] = np.sqrt(var_x[0, 0]) / scale
+  np.testing.assert_allclose(spreads[1 / 16], spreads[0.25], rtol=0.03)
+  np.testing.assert_allclose(spreads[0.25], 16.0, rtol=0.03)
