@@ -3,7 +3,12 @@
 Observed centres and the last observed box in cyan, the ground-truth future centres and final box
 in red, the K predicted centre tracks in green with the final box of the best prediction (the one
 closest to the ground truth by C_MSE; without ground truth, prediction 0, the soft-argmax goal
-under TTST) drawn thicker. The background is the scene frame, or a dark blank canvas.
+under TTST) drawn thicker, and the K sampled goals as white dots. A legend in the top-left corner
+names them. The background is the scene frame, or a dark blank canvas.
+
+``--goal-heatmap`` (with ``--checkpoint``) lays the step-45 goal heatmap under the tracks, as in
+the paper's Fig. 6: the sigmoid of the goal decoder's last map, which the goals are sampled from,
+scaled to its maximum and drawn as a translucent colour map (transparent where it is near 0).
 
 Command line::
 
@@ -11,7 +16,7 @@ Command line::
   python -m goalnet_jax.visualize --input tracks.json --predictions preds.json --out-dir pics
   # Predict and draw windows of a split (scenes from the TFDS records when they have them):
   python -m goalnet_jax.visualize --checkpoint workdir/jaad --windows 0 100 200 --out-dir pics \\
-      [--split test] [--data-root data/JAAD | --data-dir data/tfds]
+      [--split test] [--data-root data/JAAD | --data-dir data/tfds] [--goal-heatmap]
 """
 
 from __future__ import annotations
@@ -25,10 +30,15 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from goalnet_jax import geometry
+
 OBSERVED = (255, 255, 0)  # BGR cyan
 TRUTH = (0, 0, 255)  # BGR red
 PREDICTED = (0, 255, 0)  # BGR green
+GOAL = (255, 255, 255)  # BGR white
 BLANK = (40, 40, 40)
+HEATMAP_COLORMAP = cv2.COLORMAP_PLASMA  # blue-purple-yellow: apart from the track colours
+HEATMAP_OPACITY = 0.7  # at the heatmap's maximum
 
 
 class VisualizeError(Exception):
@@ -49,6 +59,64 @@ def _box(image: np.ndarray, box: np.ndarray, color, thickness: int) -> None:
   cv2.rectangle(image, (x1, y1), (x2, y2), color, thickness, cv2.LINE_AA)
 
 
+def _dot(image: np.ndarray, point: np.ndarray, color, radius: int) -> None:
+  center = tuple(int(v) for v in np.round(point))
+  cv2.circle(image, center, radius + 1, (0, 0, 0), -1, cv2.LINE_AA)
+  cv2.circle(image, center, radius, color, -1, cv2.LINE_AA)
+
+
+def _heatmap_colours(values: np.ndarray) -> np.ndarray:
+  """(..., 3) uint8 BGR colours of values in [0, 1]."""
+  levels = np.round(np.clip(values, 0.0, 1.0) * 255).astype(np.uint8)
+  return cv2.applyColorMap(levels.reshape(-1, 1), HEATMAP_COLORMAP).reshape(*values.shape, 3)
+
+
+def overlay_heatmap(image: np.ndarray, heatmap: np.ndarray) -> np.ndarray:
+  """``image`` with ``heatmap`` (any size, resized to the image) as a translucent colour map.
+
+  The map is divided by its maximum; the opacity grows with the value, so the picture shows
+  through where the map is near 0.
+  """
+  height, width = image.shape[:2]
+  values = cv2.resize(np.asarray(heatmap, np.float32), (width, height),
+                      interpolation=cv2.INTER_LINEAR)
+  values = values / max(float(values.max()), 1e-12)
+  alpha = (HEATMAP_OPACITY * values)[..., None]
+  blended = image * (1 - alpha) + _heatmap_colours(values) * alpha
+  return np.round(blended).astype(np.uint8)
+
+
+def draw_legend(image: np.ndarray, entries: Sequence[tuple[str, Any]]) -> None:
+  """Draws ``(label, colour)`` entries in the top-left corner, in place.
+
+  A colour is a BGR tuple (drawn as a line), ``'dot'`` (a goal dot) or ``'heatmap'`` (a strip
+  of the heatmap colours).
+  """
+  font, scale = cv2.FONT_HERSHEY_SIMPLEX, max(0.35, image.shape[0] / 1400)
+  thickness = max(1, round(image.shape[0] / 700))
+  (_, text_height), baseline = cv2.getTextSize('Ag', font, scale, thickness)
+  row = text_height + baseline + max(2, text_height // 2)
+  swatch = 2 * text_height
+  margin = max(4, text_height // 2)
+  text_width = max(cv2.getTextSize(label, font, scale, thickness)[0][0] for label, _ in entries)
+  x2, y2 = 3 * margin + swatch + text_width, 2 * margin + row * len(entries)
+  # A translucent dark panel keeps the labels readable on any scene.
+  panel = image[:y2, :x2]
+  panel[:] = (panel * 0.35 + np.asarray(BLANK) * 0.65).astype(np.uint8)
+  for i, (label, colour) in enumerate(entries):
+    y = margin + i * row + row // 2
+    x = margin
+    if colour == 'dot':
+      _dot(image, np.array([x + swatch / 2, y]), GOAL, max(2, text_height // 3))
+    elif colour == 'heatmap':
+      strip = _heatmap_colours(np.linspace(0.0, 1.0, swatch))[None]
+      image[y - text_height // 2:y + text_height // 2 + 1, x:x + swatch] = strip
+    else:
+      cv2.line(image, (x, y), (x + swatch, y), colour, max(2, thickness + 1), cv2.LINE_AA)
+    cv2.putText(image, label, (x + swatch + margin, y + text_height // 2), font, scale,
+                (255, 255, 255), thickness, cv2.LINE_AA)
+
+
 def best_prediction(pred_centers: np.ndarray, gt_boxes: np.ndarray | None) -> int:
   """Index of the prediction with the smallest centre MSE to the truth (0 without truth)."""
   if gt_boxes is None:
@@ -57,8 +125,9 @@ def best_prediction(pred_centers: np.ndarray, gt_boxes: np.ndarray | None) -> in
 
 
 def draw(obs_boxes: np.ndarray, pred_centers: np.ndarray, pred_boxes: np.ndarray,
-         gt_boxes: np.ndarray | None = None, *, scene_bgr: np.ndarray | None = None,
-         image_size: Sequence[int] = (1080, 1920)) -> np.ndarray:
+         gt_boxes: np.ndarray | None = None, *, goals: np.ndarray | None = None,
+         goal_heatmap: np.ndarray | None = None, scene_bgr: np.ndarray | None = None,
+         image_size: Sequence[int] = (1080, 1920), legend: bool = True) -> np.ndarray:
   """One picture.
 
   Args:
@@ -66,8 +135,11 @@ def draw(obs_boxes: np.ndarray, pred_centers: np.ndarray, pred_boxes: np.ndarray
     pred_centers: (K, 45, 2) predicted centres.
     pred_boxes: (K, 45, 4) predicted boxes.
     gt_boxes: (45, 4) ground-truth future boxes, or None.
+    goals: (K, 2) sampled goals, or None.
+    goal_heatmap: step-45 goal probabilities covering the picture (any resolution), or None.
     scene_bgr: (H, W, 3) uint8 frame, or None for a blank canvas of ``image_size``.
     image_size: (height, width) of the blank canvas.
+    legend: name the colours in the top-left corner.
 
   Returns:
     (H, W, 3) uint8 BGR image.
@@ -77,6 +149,8 @@ def draw(obs_boxes: np.ndarray, pred_centers: np.ndarray, pred_boxes: np.ndarray
     image[:] = BLANK
   else:
     image = scene_bgr.copy()
+  if goal_heatmap is not None:
+    image = overlay_heatmap(image, goal_heatmap)
   thick = max(2, round(image.shape[0] / 360))
   for track in pred_centers:
     _polyline(image, track, PREDICTED, max(2, thick - 1))
@@ -88,6 +162,18 @@ def draw(obs_boxes: np.ndarray, pred_centers: np.ndarray, pred_boxes: np.ndarray
     _box(image, gt_boxes[-1], TRUTH, thick)
   _polyline(image, _centers(obs_boxes), OBSERVED, thick)
   _box(image, obs_boxes[-1], OBSERVED, thick)
+  for goal in [] if goals is None else goals:
+    _dot(image, goal, GOAL, thick)
+  if legend:
+    entries = [('observed', OBSERVED)]
+    if gt_boxes is not None:
+      entries.append(('ground truth', TRUTH))
+    entries.append((f'{len(pred_centers)} predictions', PREDICTED))
+    if goals is not None:
+      entries.append(('goals', 'dot'))
+    if goal_heatmap is not None:
+      entries.append(('goal heatmap (step 45)', 'heatmap'))
+    draw_legend(image, entries)
   return image
 
 
@@ -133,14 +219,25 @@ def from_files(input_path: str | pathlib.Path, predictions_path: str | pathlib.P
       scene_bgr = cv2.imread(str(scene), cv2.IMREAD_COLOR)
       if scene_bgr is None:
         raise VisualizeError(f'{input_path}: tracks[{n}].scene: cannot read {scene}')
+    goals = pred.get('goals')
     image = draw(obs, np.asarray(pred['centers']), np.asarray(pred['boxes']), gt,
-                 scene_bgr=scene_bgr, image_size=image_size)
+                 goals=None if goals is None else np.asarray(goals), scene_bgr=scene_bgr,
+                 image_size=image_size)
     written.append(write_png(pathlib.Path(out_dir) / f'{n:04d}_{_safe_name(track_id)}.png',
                              image))
   return written
 
 
 # --- From a checkpoint and a split ---------------------------------------------------------
+
+
+def _frame_part(canvas_image: np.ndarray, scale: float, image_size: Sequence[int]) -> np.ndarray:
+  """The frame resized by s at the top-left of a heatmap canvas, blown back up to
+  ``image_size`` (height, width)."""
+  height, width = image_size
+  h, w = geometry.scaled_size(height, width, scale)
+  return cv2.resize(np.asarray(canvas_image)[:h, :w], (width, height),
+                    interpolation=cv2.INTER_LINEAR)
 
 
 def _windows_with_scenes(predictor, name: str, split: str, data_dir: str, wanted: set[int]):
@@ -160,9 +257,10 @@ def _windows_with_scenes(predictor, name: str, split: str, data_dir: str, wanted
 def from_checkpoint(checkpoint: str, windows: Sequence[int], out_dir: str | pathlib.Path, *,
                     split: str = 'test', dataset: str | None = None,
                     data_root: str | None = None, data_dir: str | None = None,
-                    num_samples: int = 20, ttst: bool = True, seed: int = 0
-                    ) -> list[pathlib.Path]:
-  """Predicts and draws the given windows (record indices) of a split."""
+                    num_samples: int = 20, ttst: bool = True, seed: int = 0,
+                    goal_heatmap: bool = False) -> list[pathlib.Path]:
+  """Predicts and draws the given windows (record indices) of a split (with the step-45 goal
+  heatmap under the tracks when ``goal_heatmap``)."""
   from goalnet_jax import evaluate, predict
   predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst, seed=seed)
   name = dataset or predictor.config.data.name
@@ -181,16 +279,19 @@ def from_checkpoint(checkpoint: str, windows: Sequence[int], out_dir: str | path
   written = []
   for index, boxes, scene in items:
     scenes = None if scene is None else np.asarray(scene)[None]
-    out = predictor(np.asarray(boxes[None, :15], np.float32), scenes,
-                    rng=evaluate.window_keys(seed, 0, np.array([index])))
+    obs = np.asarray(boxes[None, :15], np.float32)
+    out = predictor(obs, scenes, rng=evaluate.window_keys(seed, 0, np.array([index])))
     scene_bgr = None
     if scene is not None:
-      # The canvas holds the frame resized by s at its top-left; blow that part back up.
-      h, w = round(height * predictor.scale), round(width * predictor.scale)
-      rgb = cv2.resize(np.asarray(scene)[:h, :w], (width, height), interpolation=cv2.INTER_LINEAR)
-      scene_bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+      scene_bgr = cv2.cvtColor(_frame_part(scene, predictor.scale, (height, width)),
+                               cv2.COLOR_RGB2BGR)
+    heatmap = None
+    if goal_heatmap:
+      heatmap = _frame_part(predictor.goal_heatmap(obs, scenes)[0], predictor.scale,
+                            (height, width))
     image = draw(boxes[:15], out['centers'][0], out['boxes'][0], boxes[15:],
-                 scene_bgr=scene_bgr, image_size=(height, width))
+                 goals=out['goals'][0], goal_heatmap=heatmap, scene_bgr=scene_bgr,
+                 image_size=(height, width))
     written.append(write_png(pathlib.Path(out_dir) / f'{split}_{index:06d}.png', image))
   return written
 
@@ -210,6 +311,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--num-samples', type=int, default=20)
   parser.add_argument('--no-ttst', action='store_true')
   parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--goal-heatmap', action='store_true',
+                      help='with --checkpoint: the step-45 goal heatmap under the tracks')
   args = parser.parse_args(argv)
   from data_prep import common as data_common
   from goalnet_jax import checkpoints, evaluate, predict
@@ -218,7 +321,11 @@ def main(argv: Sequence[str] | None = None) -> int:
       written = from_checkpoint(args.checkpoint, args.windows, args.out_dir, split=args.split,
                                 dataset=args.dataset, data_root=args.data_root,
                                 data_dir=args.data_dir, num_samples=args.num_samples,
-                                ttst=not args.no_ttst, seed=args.seed)
+                                ttst=not args.no_ttst, seed=args.seed,
+                                goal_heatmap=args.goal_heatmap)
+    elif args.goal_heatmap:
+      raise VisualizeError('--goal-heatmap: needs --checkpoint (a predictions file has no '
+                           'heatmap)')
     elif args.input and args.predictions:
       written = from_files(args.input, args.predictions, args.out_dir)
     else:

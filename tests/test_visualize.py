@@ -1,4 +1,5 @@
-"""Pictures: the PNGs exist and show the observed (cyan), true (red) and predicted (green) tracks."""
+"""Pictures: the PNGs exist and show the observed (cyan), true (red) and predicted (green) tracks,
+the goals, a legend and the goal heatmap."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import cv2
 import numpy as np
 
 from goalnet_jax import visualize
+
+import helpers
 
 IMAGE_SIZE = (180, 320)
 
@@ -28,7 +31,7 @@ def _has(image: np.ndarray, bgr) -> bool:
 
 def test_draw_colours_on_blank_canvas(tmp_path):
   obs, gt, centers, boxes = _scenario()
-  image = visualize.draw(obs, centers, boxes, gt, image_size=IMAGE_SIZE)
+  image = visualize.draw(obs, centers, boxes, gt, image_size=IMAGE_SIZE, legend=False)
   path = visualize.write_png(tmp_path / 'a.png', image)
   back = cv2.imread(str(path))
   assert back.shape == (*IMAGE_SIZE, 3)
@@ -36,6 +39,77 @@ def test_draw_colours_on_blank_canvas(tmp_path):
     assert _has(back, colour), colour
   # The best prediction is the middle one (zero spread): it coincides with the truth.
   assert visualize.best_prediction(centers, gt) == 1
+
+
+def test_legend_names_what_is_drawn():
+  obs, gt, centers, boxes = _scenario()
+  goals = centers[:, -1]
+  size = (1080, 1920)  # the legend scales with the picture; this is the JAAD frame size
+  shift = np.array([1000.0, 400.0])  # tracks away from the legend corner
+  box_shift = np.tile(shift, 2)
+  args = (obs + box_shift, centers + shift, boxes + box_shift, gt + box_shift)
+  bare = visualize.draw(*args, goals=goals + shift, image_size=size, legend=False)
+  with_legend = visualize.draw(*args, goals=goals + shift, image_size=size)
+  changed = np.abs(with_legend.astype(int) - bare).sum(axis=-1) > 0
+  rows, cols = np.nonzero(changed)
+  # Only the top-left corner changes: white labels and a swatch of each colour.
+  assert rows.max() < size[0] // 4 and cols.max() < size[1] // 4
+  corner = with_legend[:rows.max() + 1, :cols.max() + 1]
+  for colour in (visualize.OBSERVED, visualize.TRUTH, visualize.PREDICTED, (255, 255, 255)):
+    assert _has(corner, colour), colour
+  # Without ground truth the legend has no red entry.
+  no_truth = visualize.draw(*args[:3], image_size=size)
+  assert not _has(no_truth, visualize.TRUTH)
+
+
+def test_goals_are_dots_at_the_goals():
+  obs, gt, centers, boxes = _scenario()
+  goals = np.array([[20.0, 150.0], [300.0, 20.0], [300.0, 160.0]])
+  image = visualize.draw(obs, centers, boxes, gt, goals=goals, image_size=IMAGE_SIZE,
+                         legend=False)
+  for x, y in goals.astype(int):
+    assert tuple(image[y, x]) == visualize.GOAL
+  assert not _has(visualize.draw(obs, centers, boxes, gt, image_size=IMAGE_SIZE, legend=False),
+                  visualize.GOAL)
+
+
+def test_goal_heatmap_overlay_colours_where_the_map_is_high():
+  obs, gt, centers, boxes = _scenario()
+  # Probabilities peaked at picture pixel (x 280, y 150), away from the tracks.
+  yy, xx = np.mgrid[0:IMAGE_SIZE[0], 0:IMAGE_SIZE[1]]
+  heatmap = 0.05 * np.exp(-((xx - 280) ** 2 + (yy - 150) ** 2) / (2 * 15.0 ** 2))
+  draw = lambda m: visualize.draw(obs, centers, boxes, gt, goal_heatmap=m,
+                                  image_size=IMAGE_SIZE, legend=False)
+  plain, overlaid = draw(None), draw(heatmap)
+  # At the maximum: the top colour of the map at full opacity over the background.
+  top = visualize._heatmap_colours(np.ones(1))[0]
+  want = (np.asarray(visualize.BLANK) * (1 - visualize.HEATMAP_OPACITY)
+          + top * visualize.HEATMAP_OPACITY)
+  np.testing.assert_allclose(overlaid[150, 280], want, atol=1)
+  # Where the map is ~0 the picture shows through unchanged.
+  np.testing.assert_array_equal(overlaid[:, :100], plain[:, :100])
+  # A coarse map (the model's canvas) is resized to the picture: same place.
+  coarse = draw(heatmap[5::10, 5::10])
+  change = np.abs(coarse.astype(int) - plain).sum(axis=-1)
+  y, x = np.unravel_index(np.argmax(change), change.shape)
+  assert abs(y - 150) <= 10 and abs(x - 280) <= 10, (y, x)
+
+
+def test_cli_from_a_checkpoint_with_the_goal_heatmap(tmp_path, capsys):
+  workdir = helpers.make_workdir(tmp_path / 'workdir')
+  common = ['--checkpoint', str(workdir), '--dataset', 'synthetic', '--windows', '3',
+            '--num-samples', '4']
+  assert visualize.main(common + ['--out-dir', str(tmp_path / 'plain')]) == 0
+  assert visualize.main(common + ['--goal-heatmap', '--out-dir', str(tmp_path / 'heat')]) == 0
+  plain = cv2.imread(str(tmp_path / 'plain' / 'test_000003.png'))
+  heat = cv2.imread(str(tmp_path / 'heat' / 'test_000003.png'))
+  assert plain.shape == heat.shape == (*helpers.TINY_IMAGE_SIZE, 3)
+  assert (np.abs(heat.astype(int) - plain).sum(axis=-1) > 30).mean() > 0.01
+  capsys.readouterr()
+  assert visualize.main(['--input', 'tracks.json', '--predictions', 'preds.json',
+                         '--goal-heatmap', '--out-dir', str(tmp_path)]) == 2
+  err = capsys.readouterr().err.strip()
+  assert err == 'error: --goal-heatmap: needs --checkpoint (a predictions file has no heatmap)'
 
 
 def test_cli_from_prediction_files_on_a_scene(tmp_path, capsys):
