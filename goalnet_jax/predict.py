@@ -15,6 +15,12 @@ the last observed width and height around the predicted centre.
 Command line::
 
   python -m goalnet_jax.predict --checkpoint WORKDIR --input tracks.json --output preds.json
+  # The same predictions from a file of python -m goalnet_jax.export (jax alone runs it):
+  python -m goalnet_jax.predict --exported goalnet.jaxexport --input tracks.json \\
+      --output preds.json
+  # Every window of a split, as the predictions file that evaluate --predictions scores:
+  python -m goalnet_jax.predict --checkpoint WORKDIR --split test --format npz \\
+      --data-root data/JAAD --output preds.npz [--max-windows N]
 
 Input JSON::
 
@@ -31,6 +37,10 @@ boxes per track).
 Output JSON: ``{"image_size", "num_samples", "ttst", "predictions": [{"id", "goals" (K, 2),
 "centers" (K, 45, 2), "boxes" (K, 45, 4)}]}`` in original pixels; ``goals[0]`` is the
 soft-argmax goal under TTST.
+
+Track (or window) i is predicted with the uint32 seed ``track_seeds(--seed, N)[i]`` and the key
+``sampling.seed_keys`` of it, as an exported predictor does: ``--checkpoint`` and ``--exported``
+write the same futures, and the other tracks of a batch change them only by float rounding.
 """
 
 from __future__ import annotations
@@ -53,6 +63,7 @@ from goalnet_jax import geometry, heatmaps, metrics, models, sampling
 
 OBSERVED_STEPS = 15
 FUTURE_STEPS = 45
+DEFAULT_NUM_SAMPLES = 20
 
 
 class PredictInputError(Exception):
@@ -212,17 +223,23 @@ class Predictor:
 
   def __call__(self, obs_boxes: np.ndarray, scenes: np.ndarray | None = None, *,
                image_size: Sequence[int] | None = None, rng: jax.Array | None = None,
-               num_samples: int | None = None, ttst: bool | None = None,
-               decode_chunk: int | None = None) -> dict[str, np.ndarray]:
+               seeds: np.ndarray | None = None, num_samples: int | None = None,
+               ttst: bool | None = None, decode_chunk: int | None = None
+               ) -> dict[str, np.ndarray]:
     """Predictions for (N, 15, 4) observed boxes and (N, H, W, 3) uint8 canvases (or None).
 
-    ``rng``: one key (split into one per track) or (N,) keys; without it every call draws a
-    fresh key from the predictor's own sequence. ``num_samples``, ``ttst`` and
-    ``decode_chunk`` override the predictor's settings for this call.
+    ``rng``: one key (split into one per track) or (N,) keys; ``seeds``: (N,) uint32, one per
+    track, made into keys by ``sampling.seed_keys`` as an exported predictor does; without
+    either, every call draws a fresh key from the predictor's own sequence. ``num_samples``,
+    ``ttst`` and ``decode_chunk`` override the predictor's settings for this call.
     """
+    n = len(obs_boxes)
+    if seeds is not None:
+      if rng is not None:
+        raise ValueError('pass rng or seeds, not both')
+      rng = sampling.seed_keys(np.asarray(seeds, np.uint32))
     if rng is None:
       self._rng, rng = jax.random.split(self._rng)
-    n = len(obs_boxes)
     keys = rng if rng.shape == (n,) else jax.random.split(rng, n)
     self._check_inputs(obs_boxes, scenes, image_size)
     out = predict_fn(self.model, self.variables, self.bbox_variables, jnp.asarray(obs_boxes),
@@ -252,6 +269,54 @@ class Predictor:
     outside = np.flatnonzero(tracks_outside_image(obs_boxes, size))
     if outside.size:
       raise ValueError(f'obs_boxes[{outside[0]}]: {_outside_image_message(size)}')
+
+
+class ExportedPredictor:
+  """A file of ``goalnet_jax.export`` behind the interface of ``Predictor`` that
+  ``predict_file`` and ``predict_split`` use (seeded calls only; K and TTST fixed at export).
+
+  Attributes:
+    function: the ``exported.ExportedPredictor``.
+    scale, image_size, num_samples, ttst: as stored in the file.
+  """
+
+  uses_scene = False
+
+  def __init__(self, path: str | pathlib.Path):
+    from goalnet_jax import exported
+    try:
+      self.function = exported.load(path)
+    except exported.ExportedFileError as e:
+      raise PredictInputError(str(e)) from None
+    self.scale = self.function.scale
+    self.image_size = self.function.image_size
+    self.num_samples = self.function.num_samples
+    self.ttst = self.function.ttst
+
+  def canvas(self, image_size: Sequence[int] | None = None) -> tuple[int, int]:
+    """The exported canvas; frames of ``image_size`` must resize onto it."""
+    height, width = self.image_size if image_size is None else image_size
+    canvas = geometry.padded_size(height, width, self.scale)
+    if canvas != self.function.canvas:
+      raise PredictInputError(
+          f'image_size: {height}x{width} frames make a {canvas[0]}x{canvas[1]} canvas at '
+          f'scale {self.scale}; the exported predictor has {self.function.canvas[0]}x'
+          f'{self.function.canvas[1]} (frames of {self.image_size[0]}x{self.image_size[1]})')
+    return canvas
+
+  def __call__(self, obs_boxes: np.ndarray, scenes: None = None, *,
+               image_size: Sequence[int] | None = None, seeds: np.ndarray
+               ) -> dict[str, np.ndarray]:
+    """Predictions for (N, 15, 4) observed boxes with (N,) uint32 ``seeds`` (see ``Predictor``)."""
+    del scenes  # trajectory-only
+    self.canvas(image_size)
+    return self.function(obs_boxes, seeds)
+
+
+def track_seeds(seed: int, count: int) -> np.ndarray:
+  """(count,) uint32 seeds of tracks 0…count-1: ``numpy.random.SeedSequence(seed)
+  .generate_state(count)``, so track i's seed depends on ``seed`` and ``i`` only."""
+  return np.random.SeedSequence(seed).generate_state(count, np.uint32)
 
 
 # --- Input file ----------------------------------------------------------------------------
@@ -358,11 +423,20 @@ def load_input(path: str | pathlib.Path, *, need_scene: bool):
     raise PredictInputError(f'{path}: {e}') from None
 
 
-def predict_file(predictor: Predictor, input_path: str | pathlib.Path,
-                 output_path: str | pathlib.Path, *, batch_size: int = 8) -> dict[str, Any]:
-  """Predicts every track of an input file and writes the output JSON; returns it."""
+def predict_file(predictor: Predictor | ExportedPredictor, input_path: str | pathlib.Path,
+                 output_path: str | pathlib.Path, *, batch_size: int = 8, seed: int = 0
+                 ) -> dict[str, Any]:
+  """Predicts every track of an input file and writes the output JSON; returns it.
+
+  Track i is predicted with seed ``track_seeds(seed, N)[i]``, so a checkpoint and its export
+  give the same futures.
+  """
   image_size, ids, boxes, scene_paths = load_input(input_path, need_scene=predictor.uses_scene)
-  canvas = predictor.canvas(image_size)
+  try:
+    canvas = predictor.canvas(image_size)
+  except PredictInputError as e:
+    raise PredictInputError(f'{input_path}: {e}') from None
+  seeds = track_seeds(seed, len(ids))
   predictions = []
   for start in tqdm.trange(0, len(ids), batch_size, desc='predict', unit='batch'):
     stop = min(start + batch_size, len(ids))
@@ -373,7 +447,7 @@ def predict_file(predictor: Predictor, input_path: str | pathlib.Path,
       scenes = np.stack([
           scene_canvas(read_scene(scene_paths[i], image_size, f'{input_path}: tracks[{i}].scene'),
                        predictor.scale, canvas) for i in take])
-    out = predictor(boxes[take], scenes, image_size=image_size)
+    out = predictor(boxes[take], scenes, image_size=image_size, seeds=seeds[take])
     for j, i in enumerate(range(start, stop)):
       predictions.append({'id': ids[i],
                           'goals': out['goals'][j].tolist(),
@@ -387,36 +461,140 @@ def predict_file(predictor: Predictor, input_path: str | pathlib.Path,
   return result
 
 
+def predict_split(predictor: Predictor | ExportedPredictor, output_path: str | pathlib.Path, *,
+                  dataset: str, split: str, data_root: str | None = None,
+                  data_dir: str | None = None, batch_size: int = 8, seed: int = 0,
+                  max_windows: int | None = None) -> int:
+  """Predicts the windows of a split and writes the predictions file of ``evaluate
+  --predictions`` (boxes, video, ped, frame); returns the number of windows.
+
+  Windows come from the annotations under ``data_root`` or the records under ``data_dir``
+  (``evaluate.split_windows``; scenes only from records), in SPEC §2 order, the first
+  ``max_windows`` of them when given. Window i is predicted with seed ``track_seeds(seed,
+  N)[i]``, so the first windows' futures do not depend on ``max_windows``.
+
+  Raises:
+    PredictInputError: a scene model without records.
+  """
+  from goalnet_jax import evaluate
+  windows = evaluate.split_windows(dataset, split, data_root=data_root, data_dir=data_dir)
+  count = len(windows) if max_windows is None else min(len(windows), max_windows)
+  seeds = track_seeds(seed, count)
+  if predictor.uses_scene:
+    from goalnet_jax import input_pipeline
+    if data_root is not None or data_dir is None:
+      raise PredictInputError('--data-dir: this model uses the scene, which only the TFDS '
+                              'records built with clips hold')
+    batches = evaluate.limit_windows(input_pipeline.create_dataset(
+        data_dir, dataset, split, batch_size=batch_size, scale=predictor.scale, train=False,
+        with_scene=True), count)
+  else:
+    batches = evaluate.window_batches(windows.boxes[:count].astype(np.float32), batch_size)
+  boxes = np.zeros((count, predictor.num_samples, FUTURE_STEPS, 4), np.float32)
+  for batch in tqdm.tqdm(batches, total=math.ceil(count / batch_size), desc='predict',
+                         unit='batch'):
+    index = np.asarray(batch['index'])
+    valid = np.asarray(batch['mask'], bool) & (index >= 0)
+    # Padding rows borrow window 0's seed; their futures are dropped.
+    out = predictor(np.asarray(batch['boxes'][:, :OBSERVED_STEPS]), batch.get('scene'),
+                    seeds=seeds[np.where(valid, index, 0)])
+    boxes[index[valid]] = out['boxes'][valid]
+  evaluate.write_predictions(output_path, boxes, windows.video_ids[:count],
+                             windows.ped_ids[:count], windows.scene_frames[:count])
+  return count
+
+
+def load_predictor(args: argparse.Namespace) -> Predictor | ExportedPredictor:
+  """The ``--checkpoint`` model, or the ``--exported`` file (K, TTST and decode chunks fixed
+  at export: a flag asking for others is an error)."""
+  if args.exported is not None:
+    predictor = ExportedPredictor(args.exported)
+    if args.num_samples is not None and args.num_samples != predictor.num_samples:
+      raise PredictInputError(f'--num-samples {args.num_samples}: {args.exported} draws '
+                              f'{predictor.num_samples} futures (set at export)')
+    if args.no_ttst and predictor.ttst:
+      raise PredictInputError(f'--no-ttst: {args.exported} was exported with TTST')
+    if args.decode_chunk is not None:
+      raise PredictInputError(f'--decode-chunk: fixed at export for {args.exported}')
+    return predictor
+  num_samples = DEFAULT_NUM_SAMPLES if args.num_samples is None else args.num_samples
+  if num_samples < 2:
+    raise PredictInputError('--num-samples must be >= 2')
+  if args.decode_chunk is not None and (args.decode_chunk < 1
+                                        or num_samples % args.decode_chunk):
+    raise PredictInputError(f'--decode-chunk {args.decode_chunk} must be a positive divisor '
+                            f'of --num-samples {num_samples}')
+  return Predictor(args.checkpoint, num_samples=num_samples, ttst=not args.no_ttst,
+                   seed=args.seed, decode_chunk=args.decode_chunk)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument('--checkpoint', required=True, help='training workdir or checkpoint folder')
-  parser.add_argument('--input', required=True, help='tracks JSON (see module docstring)')
-  parser.add_argument('--output', required=True, help='predictions JSON to write')
-  parser.add_argument('--num-samples', type=int, default=20, help='K futures per track')
+  model = parser.add_mutually_exclusive_group(required=True)
+  model.add_argument('--checkpoint', help='training workdir or checkpoint folder')
+  model.add_argument('--exported', help='file of python -m goalnet_jax.export')
+  source = parser.add_mutually_exclusive_group(required=True)
+  source.add_argument('--input', help='tracks JSON (see module docstring)')
+  source.add_argument('--split', choices=['train', 'val', 'test'],
+                      help='predict every window of this split (see --dataset)')
+  parser.add_argument('--output', required=True, help='predictions file to write')
+  parser.add_argument('--format', choices=['json', 'npz'],
+                      help='output format: json for --input, npz for --split (the default)')
+  parser.add_argument('--dataset', help='with --split: jaad, pie or synthetic (default: the '
+                      "model's training set)")
+  parser.add_argument('--data-root', help='with --split: parse these annotations '
+                      '(trajectory-only models)')
+  parser.add_argument('--data-dir', help="with --split: the TFDS records (default: the "
+                      "checkpoint config's data_dir)")
+  parser.add_argument('--max-windows', type=int, help='with --split: the first N windows only')
+  parser.add_argument('--num-samples', type=int,
+                      help=f'K futures per track (default {DEFAULT_NUM_SAMPLES}; an exported '
+                      'file has its own)')
   parser.add_argument('--no-ttst', action='store_true', help='sample goals without TTST')
   parser.add_argument('--batch-size', type=int, default=8)
-  parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--seed', type=int, default=0,
+                      help='track i gets seed track_seeds(SEED, N)[i] (see track_seeds)')
   parser.add_argument('--decode-chunk', type=int,
                       help='goals per trajectory-decoder call (divides K; default all K). At the '
                            "paper's 480x288, K=20 at batch 8 needs ~17 GiB at once, ~3.4 GiB "
                            'in chunks of 4')
   args = parser.parse_args(argv)
-  from goalnet_jax import checkpoints
+  from data_prep import common as data_common
+  from goalnet_jax import checkpoints, evaluate
   try:
-    if args.num_samples < 2 or args.batch_size < 1:
-      raise PredictInputError('--num-samples must be >= 2 and --batch-size >= 1')
-    if args.decode_chunk is not None and (args.decode_chunk < 1
-                                          or args.num_samples % args.decode_chunk):
-      raise PredictInputError(f'--decode-chunk {args.decode_chunk} must be a positive divisor '
-                              f'of --num-samples {args.num_samples}')
-    predictor = Predictor(args.checkpoint, num_samples=args.num_samples, ttst=not args.no_ttst,
-                          seed=args.seed, decode_chunk=args.decode_chunk)
-    result = predict_file(predictor, args.input, args.output, batch_size=args.batch_size)
-  except (PredictInputError, checkpoints.CheckpointError) as e:
+    output_format = args.format or ('json' if args.input else 'npz')
+    if output_format != ('json' if args.input else 'npz'):
+      raise PredictInputError(f'--format {output_format}: --input writes json, --split npz')
+    if args.batch_size < 1:
+      raise PredictInputError('--batch-size must be >= 1')
+    if args.input and any(v is not None for v in (args.dataset, args.data_root, args.data_dir,
+                                                  args.max_windows)):
+      raise PredictInputError('--dataset, --data-root, --data-dir and --max-windows go with '
+                              '--split')
+    if args.max_windows is not None and args.max_windows < 1:
+      raise PredictInputError('--max-windows must be >= 1')
+    predictor = load_predictor(args)
+    if args.input:
+      result = predict_file(predictor, args.input, args.output, batch_size=args.batch_size,
+                            seed=args.seed)
+      count = len(result['predictions'])
+    else:
+      if isinstance(predictor, Predictor):
+        dataset = args.dataset or predictor.config.data.name
+        data_dir = args.data_dir or predictor.config.data.get('data_dir')
+      else:
+        dataset = args.dataset or predictor.function.metadata['dataset']
+        data_dir = args.data_dir
+      count = predict_split(predictor, args.output, dataset=dataset, split=args.split,
+                            data_root=args.data_root, data_dir=data_dir,
+                            batch_size=args.batch_size, seed=args.seed,
+                            max_windows=args.max_windows)
+  except (PredictInputError, checkpoints.CheckpointError, evaluate.EvaluationError,
+          data_common.DatasetError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
-  print(f'wrote {len(result["predictions"])} predictions to {args.output}')
+  print(f'wrote {count} predictions to {args.output}')
   return 0
 
 

@@ -16,7 +16,8 @@ replacement (Gumbel top-k).
 
 Goals are (x, y) = (column, row) in heatmap pixels. Everything is a pure function of arrays and
 keys; one call handles a whole batch (vmap over samples, ``lax.while_loop`` for k-means).
-Every map has its own key, so a sample's goals do not depend on the batch it is in.
+Every map has its own key, so a sample's goals do not depend on the batch it is in;
+``seed_keys`` makes those keys from plain integer seeds, one per track.
 
 Differences from ``kmeans_pytorch``: an empty cluster keeps its previous centre (instead of
 jumping to a random sample every iteration, which can keep the loop from ever converging when
@@ -37,6 +38,16 @@ NUM_PIXEL_SAMPLES = 10_000
 REL_THRESHOLD = 0.002
 KMEANS_TOL = 1e-3
 KMEANS_MAX_ITER = 1000
+# Named, not the process default (``jax_default_prng_impl``): an exported predictor and a
+# checkpoint must turn the same seed into the same key wherever they run.
+SEED_KEY_IMPL = 'threefry2x32'
+
+
+@jax.jit
+def seed_keys(seeds: jax.Array) -> jax.Array:
+  """(N,) PRNG keys ``jax.random.key(seed, impl='threefry2x32')`` of (N,) uint32 seeds."""
+  return jax.vmap(functools.partial(jax.random.key, impl=SEED_KEY_IMPL))(
+      jnp.asarray(seeds, jnp.uint32))
 
 
 def _pixel_xy(flat_index: jax.Array, width: int) -> jax.Array:

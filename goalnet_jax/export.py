@@ -1,0 +1,117 @@
+"""Exports a trained trajectory-only GoalNet as one file that jax alone can run.
+
+Command line::
+
+  python -m goalnet_jax.export --checkpoint WORKDIR --out goalnet.jaxexport \\
+      [--num-samples 20] [--no-ttst] [--decode-chunk C] [--platforms cpu cuda tpu]
+
+The whole jitted ``predict.predict_fn`` (distance maps, encoder, goal decoder, TTST or top-k
+sampling, the K trajectory decodes, the bbox module) is serialised with ``jax.export``, the
+weights included as constants and the batch size symbolic, behind the signature
+``(obs_boxes float32[N, 15, 4], seeds uint32[N]) -> {'goals', 'centers', 'boxes'}``; each
+track's key is ``sampling.seed_keys`` of its seed, as in ``predict.Predictor(seeds=...)``.
+``goalnet_jax.exported.load`` reads the file (format in its docstring) without flax or the model
+code; ``python -m goalnet_jax.predict --exported FILE`` uses it like a checkpoint.
+
+``--platforms`` lowers for several backends at once (``cuda`` and ``tpu`` lower on a CPU-only
+machine too); the default is the CPU only. Models that use the scene are not exported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+from jax import export as jax_export
+
+from goalnet_jax import exported, predict, sampling
+
+PLATFORMS = ('cpu', 'cuda', 'rocm', 'tpu')
+
+
+class ExportError(Exception):
+  """The checkpoint cannot be exported as asked; the message is one line."""
+
+
+def export_predictor(checkpoint: str, *, num_samples: int = 20, ttst: bool = True,
+                     decode_chunk: int | None = None, platforms: Sequence[str] = ('cpu',)
+                     ) -> tuple[dict[str, Any], bytes]:
+  """The metadata and serialised prediction function of a checkpoint.
+
+  Args:
+    checkpoint: a training workdir or checkpoint folder (``checkpoints.load_for_inference``).
+    num_samples: K futures per track.
+    ttst: goals by the test-time sampling trick (else top-k sampling without replacement).
+    decode_chunk: goals per trajectory-decoder call (divides K; None: all K at once).
+    platforms: ``jax.export`` platforms to lower for.
+
+  Returns:
+    ``(metadata, serialized)`` for ``exported.write``.
+
+  Raises:
+    ExportError: a scene model, or bad settings. checkpoints.CheckpointError: no checkpoint.
+  """
+  if num_samples < 2:
+    raise ExportError(f'--num-samples must be >= 2, got {num_samples}')
+  if decode_chunk is not None and (decode_chunk < 1 or num_samples % decode_chunk):
+    raise ExportError(f'--decode-chunk {decode_chunk} must be a positive divisor of '
+                      f'--num-samples {num_samples}')
+  unknown = sorted(set(platforms) - set(PLATFORMS))
+  if unknown or not platforms:
+    raise ExportError(f'--platforms: {unknown or "none"} not among {list(PLATFORMS)}')
+  predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst,
+                                decode_chunk=decode_chunk)
+  if predictor.uses_scene:
+    raise ExportError(f'{checkpoint}: the model uses the scene (scene='
+                      f'{predictor.model.scene!r}); only trajectory-only models are exported')
+  canvas = predictor.canvas()
+
+  def predict_seeded(obs_boxes: jax.Array, seeds: jax.Array) -> dict[str, jax.Array]:
+    return predict.predict_fn(predictor.model, predictor.variables, predictor.bbox_variables,
+                              obs_boxes, None, sampling.seed_keys(seeds),
+                              num_samples=num_samples, ttst=ttst, scale=predictor.scale,
+                              canvas=canvas, decode_chunk=decode_chunk)
+
+  batch, = jax_export.symbolic_shape('N')
+  lowered = jax_export.export(jax.jit(predict_seeded), platforms=tuple(platforms))(
+      jax.ShapeDtypeStruct((batch, predict.OBSERVED_STEPS, 4), jnp.float32),
+      jax.ShapeDtypeStruct((batch,), jnp.uint32))
+  metadata = {'num_samples': num_samples, 'ttst': ttst, 'scale': predictor.scale,
+              'image_size': list(predictor.image_size), 'canvas': list(canvas),
+              'bbox_module': predictor.bbox_variables is not None,
+              'platforms': list(lowered.platforms), 'dataset': str(predictor.config.data.name),
+              'jax_version': jax.__version__}
+  return metadata, bytes(lowered.serialize())
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument('--checkpoint', required=True, help='training workdir or checkpoint folder')
+  parser.add_argument('--out', required=True, help='file to write')
+  parser.add_argument('--num-samples', type=int, default=20, help='K futures per track')
+  parser.add_argument('--no-ttst', action='store_true', help='sample goals without TTST')
+  parser.add_argument('--decode-chunk', type=int,
+                      help='goals per trajectory-decoder call (divides K; default all K)')
+  parser.add_argument('--platforms', nargs='+', default=['cpu'], metavar='PLATFORM',
+                      help=f'jax.export platforms among {", ".join(PLATFORMS)} (default: cpu)')
+  args = parser.parse_args(argv)
+  from goalnet_jax import checkpoints
+  try:
+    metadata, serialized = export_predictor(
+        args.checkpoint, num_samples=args.num_samples, ttst=not args.no_ttst,
+        decode_chunk=args.decode_chunk, platforms=args.platforms)
+  except (ExportError, checkpoints.CheckpointError) as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  size = exported.write(args.out, metadata, serialized)
+  print(f'wrote {args.out} ({size / 2**20:.1f} MiB; K={metadata["num_samples"]}, '
+        f'{"TTST" if metadata["ttst"] else "no TTST"}, platforms {",".join(metadata["platforms"])})')
+  return 0
+
+
+if __name__ == '__main__':
+  sys.exit(main())

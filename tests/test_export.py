@@ -1,0 +1,165 @@
+"""Exported predictor: a file that jax alone runs, giving the checkpoint's predictions."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from goalnet_jax import export, exported, predict
+
+import helpers
+from test_predict import walking_tracks
+
+K = 4  # K and the batch sizes of test_predict: shapes compiled once per session
+
+
+@pytest.fixture(scope='module')
+def workdir(tmp_path_factory) -> pathlib.Path:
+  return helpers.make_workdir(tmp_path_factory.mktemp('workdir'))
+
+
+@pytest.fixture(scope='module')
+def exported_file(workdir, tmp_path_factory) -> pathlib.Path:
+  path = tmp_path_factory.mktemp('exported') / 'tiny.jaxexport'
+  assert export.main(['--checkpoint', str(workdir), '--out', str(path), '--num-samples',
+                      str(K)]) == 0
+  return path
+
+
+# Loads the file in a process where flax, orbax, ml_collections and the model code cannot be
+# imported, and saves the predictions for argv[2] (boxes, seeds) to argv[3].
+_FRESH_PROCESS = textwrap.dedent('''
+    import sys
+
+    class Blocked:
+      def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('flax', 'orbax', 'ml_collections') or name.startswith(
+            'goalnet_jax.models'):
+          raise ImportError(f'{name} is blocked in this test')
+
+    sys.meta_path.insert(0, Blocked())
+    import numpy as np
+    from goalnet_jax import exported
+
+    predictor = exported.load(sys.argv[1])
+    with np.load(sys.argv[2]) as inputs:
+      out = predictor(inputs['boxes'], inputs['seeds'])
+    np.savez(sys.argv[3], **out)
+    heavy = [m for m in sys.modules if m.split('.')[0] in ('flax', 'orbax', 'ml_collections')
+             or m.startswith('goalnet_jax.models')]
+    print(','.join(heavy) or 'clean')
+''')
+
+
+def test_loads_without_flax_and_predicts_like_the_checkpoint(workdir, exported_file, tmp_path):
+  metadata = json.loads(exported_file.read_bytes().partition(b'\n')[0])
+  assert metadata['format'] == exported.FORMAT and metadata['num_samples'] == K
+  assert metadata['ttst'] is True and metadata['bbox_module'] is True
+  assert metadata['platforms'] == ['cpu'] and metadata['canvas'] == list(helpers.TINY_CANVAS)
+  boxes = walking_tracks(3)
+  seeds = np.array([0, 7, 2**32 - 1], np.uint32)
+  np.savez(tmp_path / 'inputs.npz', boxes=boxes, seeds=seeds)
+  run = subprocess.run([sys.executable, '-c', _FRESH_PROCESS, str(exported_file),
+                        str(tmp_path / 'inputs.npz'), str(tmp_path / 'out.npz')],
+                       capture_output=True, text=True, timeout=600)
+  assert run.returncode == 0, run.stderr[-3000:]
+  assert run.stdout.strip().splitlines()[-1] == 'clean'
+  want = predict.Predictor(workdir, num_samples=K)(boxes, seeds=seeds)
+  with np.load(tmp_path / 'out.npz') as got:
+    assert got['goals'].shape == (3, K, 2) and got['boxes'].shape == (3, K, 45, 4)
+    for key in ('goals', 'centers', 'boxes'):
+      np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-4, err_msg=key)
+
+
+def test_predict_cli_exported_writes_the_checkpoint_json(workdir, exported_file, tmp_path):
+  tracks = tmp_path / 'tracks.json'
+  tracks.write_text(json.dumps({
+      'image_size': list(helpers.TINY_IMAGE_SIZE),
+      'tracks': [{'id': f'p{i}', 'boxes': b.tolist()} for i, b in enumerate(walking_tracks(5))]}))
+  outputs = {}
+  for batch_size in (3, 2):  # 5 tracks: the last batch padded either way
+    for flag, model in (('--checkpoint', workdir), ('--exported', exported_file)):
+      out = tmp_path / f'{flag[2:]}_{batch_size}.json'
+      assert predict.main([flag, str(model), '--input', str(tracks), '--output', str(out),
+                           '--num-samples', str(K), '--batch-size', str(batch_size),
+                           '--seed', '3']) == 0
+      outputs[flag, batch_size] = json.loads(out.read_text())
+  for batch_size in (3, 2):
+    want, got = outputs['--checkpoint', batch_size], outputs['--exported', batch_size]
+    assert {k: v for k, v in got.items() if k != 'predictions'} == {
+        k: v for k, v in want.items() if k != 'predictions'}
+    assert [p['id'] for p in got['predictions']] == ['p0', 'p1', 'p2', 'p3', 'p4']
+    for a, b in zip(want['predictions'], got['predictions']):
+      np.testing.assert_allclose(b['boxes'], a['boxes'], rtol=0, atol=1e-4)
+      np.testing.assert_allclose(b['goals'], a['goals'], rtol=0, atol=1e-4)
+  # A track's futures depend on its seed, not on the batch it is in (up to float rounding).
+  for a, b in zip(outputs['--exported', 3]['predictions'],
+                  outputs['--exported', 2]['predictions']):
+    np.testing.assert_allclose(b['boxes'], a['boxes'], rtol=1e-5, atol=1e-2)
+
+
+def test_several_platforms_lower_on_a_cpu_machine(workdir, tmp_path):
+  metadata, serialized = export.export_predictor(str(workdir), num_samples=K,
+                                                 platforms=('cpu', 'cuda', 'tpu'))
+  assert metadata['platforms'] == ['cpu', 'cuda', 'tpu']
+  path = tmp_path / 'multi.jaxexport'
+  exported.write(path, metadata, serialized)
+  loaded = exported.load(path)
+  assert loaded.num_samples == K and tuple(loaded.exported.platforms) == ('cpu', 'cuda', 'tpu')
+
+
+def _error(path: pathlib.Path) -> str:
+  with pytest.raises(exported.ExportedFileError) as info:
+    exported.load(path)
+  message = str(info.value)
+  assert '\n' not in message and str(path) in message
+  return message
+
+
+def test_bad_files_and_inputs_give_one_line_errors(exported_file, tmp_path, capsys):
+  assert 'no such file' in _error(tmp_path / 'missing.jaxexport')
+  data = exported_file.read_bytes()
+  header, _, body = data.partition(b'\n')
+  metadata = json.loads(header)
+  cases = {
+      'not_ours': (b'{"a": 1}\n' + body, 'not an exported GoalNet predictor'),
+      'binary': (body, 'not an exported GoalNet predictor'),
+      'version': (json.dumps({**metadata, 'format_version': 99}).encode() + b'\n' + body,
+                  'format_version 99'),
+      'field': (json.dumps({**metadata, 'num_samples': 'four'}).encode() + b'\n' + body,
+                'metadata num_samples: expected int'),
+      'truncated': (data[:len(header) + 1 + 1000], 'cannot deserialise'),
+  }
+  for name, (content, message) in cases.items():
+    path = tmp_path / f'{name}.jaxexport'
+    path.write_bytes(content)
+    assert message in _error(path), name
+  predictor = exported.load(exported_file)
+  with pytest.raises(ValueError, match=r'obs_boxes: expected shape \(N, 15, 4\)'):
+    predictor(np.zeros((2, 14, 4)), np.zeros(2, np.uint32))
+  with pytest.raises(ValueError, match=r'seeds: expected shape \(2,\)'):
+    predictor(walking_tracks(2), np.zeros(3, np.uint32))
+  with pytest.raises(ValueError, match=r'seeds: expected integers in \[0, 2\*\*32\)'):
+    predictor(walking_tracks(2), np.array([-1, 0]))
+  # The CLI: settings fixed at export, and a frame size of another canvas.
+  tracks = tmp_path / 'tracks.json'
+  tracks.write_text(json.dumps({'image_size': [720, 1280],
+                                'tracks': [{'boxes': walking_tracks(1)[0].tolist()}]}))
+  common = ['--exported', str(exported_file), '--input', str(tracks), '--output',
+            str(tmp_path / 'o.json')]
+  assert predict.main(common + ['--num-samples', '20']) == 2
+  assert predict.main(common + ['--decode-chunk', '2']) == 2
+  assert predict.main(common) == 2
+  assert predict.main(['--exported', str(tmp_path / 'binary.jaxexport'), '--input',
+                       str(tracks), '--output', str(tmp_path / 'o.json')]) == 2
+  lines = capsys.readouterr().err.strip().splitlines()
+  assert len(lines) == 4 and all(line.startswith('error: ') for line in lines)
+  assert 'draws 4 futures (set at export)' in lines[0] and '--decode-chunk' in lines[1]
+  assert 'tracks.json: image_size: 720x1280 frames make a' in lines[2]
+  assert 'not an exported GoalNet predictor' in lines[3]
