@@ -8,6 +8,23 @@ Command line::
       [--output PREFIX]
   # The constant-velocity baseline straight from the annotations (no checkpoint, no records):
   python -m goalnet_jax.evaluate --baseline cv --dataset jaad --data-root data/JAAD --split test
+  # Predictions of any method, from a file:
+  python -m goalnet_jax.evaluate --predictions preds.npz --dataset jaad --data-root data/JAAD \\
+      --split test
+
+A predictions file is an ``.npz`` (``np.savez``) holding, for every window of the split in the
+order of SPEC §2 (``--max-windows N``: the first N; ``--subset N``: the drawn ones, in order):
+
+  boxes  (N, K, 45, 4) float   K >= 1 futures ``[x1, y1, x2, y2]``, original pixels
+  video  (N,) str              e.g. ``video_0005``
+  ped    (N,) str              e.g. ``0_5_12b``
+  frame  (N,) int              frame of the last observed box (the window's 15th)
+
+The ids are checked against the split's windows (annotations under ``--data-root``, or the
+records under ``--data-dir``); the first window that differs, is missing or is extra is named.
+The best-of-K metrics use all K futures; the KDE-NLL is computed from them when K is at least
+``--nll-samples`` (2,000, as in the papers). ``python -m goalnet_jax.predict --split`` writes
+this format for GoalNet. The default output prefix is ``<file>_eval_<split>`` beside the file.
 
 It prints one row of Table 2 (MSE 0.5/1.0/1.5 s, C_MSE, CF_MSE, NLL; SPEC §7) and writes it to
 ``PREFIX.json`` and ``PREFIX.md`` (default prefix: ``<checkpoint>/eval_<split>``, or
@@ -36,11 +53,13 @@ undefined. A window whose K boxes are degenerate all the same gives NaN, as scip
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import math
 import pathlib
 import sys
+import zipfile
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import jax
@@ -52,6 +71,7 @@ import tqdm
 from goalnet_jax import baselines, metrics
 
 OBSERVED_STEPS = 15
+FUTURE_STEPS = 45
 COLUMNS = (('mse_15', 'MSE 0.5s'), ('mse_30', 'MSE 1.0s'), ('mse_45', 'MSE 1.5s'),
            ('cmse', 'C_MSE'), ('cfmse', 'CF_MSE'), ('kde_nll', 'NLL'))
 Batch = dict[str, np.ndarray]
@@ -165,17 +185,167 @@ def limit_windows(batches: Iterable[Batch], max_windows: int | None) -> Iterator
     yield {**batch, 'mask': mask}
 
 
-def annotation_windows(name: str, root: str | None, split: str) -> np.ndarray:
-  """(N, 60, 4) windows of a split parsed from the annotations (``data_prep``)."""
+def annotation_split(name: str, root: str | None, split: str):
+  """The ``data_prep.common.Windows`` (boxes and ids) of a split parsed from the annotations
+  (the synthetic generator at its default size for ``'synthetic'``)."""
   from data_prep import jaad, pie, synthetic
   if name == 'synthetic':
-    return synthetic.load_windows(split).boxes
+    return synthetic.load_windows(split)
   loaders = {'jaad': jaad.load_windows, 'pie': pie.load_windows}
   if name not in loaders:
     raise EvaluationError(f'--dataset: unknown dataset {name!r} (jaad, pie or synthetic)')
   if root is None:
     raise EvaluationError(f'--data-root: needed to parse {name} annotations')
-  return loaders[name](root, split).boxes
+  return loaders[name](root, split)
+
+
+def annotation_windows(name: str, root: str | None, split: str) -> np.ndarray:
+  """(N, 60, 4) windows of a split parsed from the annotations (``data_prep``)."""
+  return annotation_split(name, root, split).boxes
+
+
+def record_split(data_dir: str, name: str, split: str):
+  """The ``data_prep.common.Windows`` (boxes and ids) of a split of the TFDS records."""
+  from data_prep import common
+  from goalnet_jax import input_pipeline
+  try:
+    source, _ = input_pipeline.open_split(data_dir, name, split)
+  except input_pipeline.DatasetNotFoundError as e:
+    raise EvaluationError(f'--data-dir: {e}') from None
+  records = [source[i] for i in range(len(source))]
+  text = lambda key: np.asarray([bytes(r[key]).decode() for r in records], str)
+  sizes = np.asarray([r['image_size'] for r in records], np.int64).reshape(-1, 2)
+  return common.Windows(
+      boxes=np.asarray([r['boxes'] for r in records], np.float64).reshape(
+          -1, common.WINDOW_LENGTH, 4),
+      video_ids=text('video_id'), set_ids=text('set_id'), ped_ids=text('ped_id'),
+      scene_frames=np.asarray([r['scene_frame'] for r in records], np.int64),
+      image_size=tuple(int(v) for v in sizes.max(axis=0)) if len(sizes) else (0, 0),
+      image_sizes=sizes)
+
+
+def split_windows(name: str, split: str, *, data_root: str | None = None,
+                  data_dir: str | None = None):
+  """The windows with their ids (``data_prep.common.Windows``) of a split, in SPEC §2 order:
+  parsed from the annotations under ``data_root`` (the generator for ``synthetic`` without
+  ``data_dir``), else read from the TFDS records under ``data_dir``."""
+  if data_root is not None or (name == 'synthetic' and data_dir is None):
+    return annotation_split(name, data_root, split)
+  if data_dir is None:
+    raise EvaluationError(f'--data-root or --data-dir: needed to find the {name} windows')
+  return record_split(data_dir, name, split)
+
+
+def selected_records(num_windows: int, args: argparse.Namespace) -> np.ndarray:
+  """Record indices that ``--subset`` / ``--max-windows`` (or neither: all) select."""
+  if args.subset is not None:
+    return random_subset(num_windows, args.subset, args.subset_seed)
+  return np.arange(num_windows if args.max_windows is None
+                   else min(num_windows, args.max_windows))
+
+
+# --- Predictions files ---------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Predictions:
+  """A predictions file of any method (see the module docstring).
+
+  Attributes:
+    boxes: (N, K, 45, 4) float ``[x1, y1, x2, y2]``, original pixels.
+    video, ped: (N,) str; frame: (N,) int64, the frame of the last observed box.
+  """
+  boxes: np.ndarray
+  video: np.ndarray
+  ped: np.ndarray
+  frame: np.ndarray
+
+
+def write_predictions(path: str | pathlib.Path, boxes: np.ndarray, video: np.ndarray,
+                      ped: np.ndarray, frame: np.ndarray) -> None:
+  """Writes a predictions file (uncompressed ``.npz``)."""
+  path = pathlib.Path(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with path.open('wb') as file:  # np.savez would append '.npz' to any other suffix
+    np.savez(file, boxes=boxes, video=np.asarray(video, str), ped=np.asarray(ped, str),
+             frame=np.asarray(frame, np.int64))
+
+
+def load_predictions(path: str | pathlib.Path) -> Predictions:
+  """Reads and checks a predictions file.
+
+  Raises:
+    EvaluationError: one line naming the file and the field: not an ``.npz``, a missing field,
+      a wrong shape or dtype, fields of different lengths, non-finite boxes.
+  """
+  path = pathlib.Path(path)
+  if not path.is_file():
+    raise EvaluationError(f'{path}: no such file')
+  try:
+    data = np.load(path, allow_pickle=False)
+  except (OSError, ValueError, zipfile.BadZipFile) as e:
+    raise EvaluationError(f'{path}: not a readable .npz file ({e})') from None
+  if not isinstance(data, np.lib.npyio.NpzFile):
+    raise EvaluationError(f'{path}: a single array, expected an .npz with boxes, video, ped '
+                          'and frame')
+  fields = {}
+  with data:
+    for name in ('boxes', 'video', 'ped', 'frame'):
+      if name not in data.files:
+        raise EvaluationError(f'{path}: {name}: missing field')
+      try:
+        fields[name] = data[name]
+      except ValueError as e:  # object arrays need pickle
+        raise EvaluationError(f'{path}: {name}: {e} (save strings as a numpy str array)'
+                              ) from None
+  boxes = fields['boxes']
+  if (boxes.ndim != 4 or boxes.shape[2:] != (FUTURE_STEPS, 4) or 0 in boxes.shape[:2]
+      or not np.issubdtype(boxes.dtype, np.floating)):
+    raise EvaluationError(f'{path}: boxes: expected float (N, K, {FUTURE_STEPS}, 4) with N, K '
+                          f'>= 1, got {boxes.dtype} {boxes.shape}')
+  finite = np.isfinite(boxes).reshape(len(boxes), -1).all(axis=1)
+  if not finite.all():
+    raise EvaluationError(f'{path}: boxes: non-finite values in window {np.argmin(finite)}')
+  for name, kinds, what in (('video', 'US', 'str'), ('ped', 'US', 'str'),
+                            ('frame', 'iu', 'integer')):
+    value = fields[name]
+    if value.ndim != 1 or value.dtype.kind not in kinds:
+      raise EvaluationError(f'{path}: {name}: expected a 1-D {what} array, got {value.dtype} '
+                            f'{value.shape}')
+    if len(value) != len(boxes):
+      raise EvaluationError(f'{path}: {name}: {len(value)} entries, boxes has {len(boxes)} '
+                            'windows')
+  return Predictions(boxes=boxes, video=fields['video'].astype(str),
+                     ped=fields['ped'].astype(str), frame=fields['frame'].astype(np.int64))
+
+
+def check_window_ids(path: str | pathlib.Path, predictions: Predictions, windows,
+                     records: np.ndarray, what: str) -> None:
+  """The file holds exactly the windows ``records`` of ``windows``, in that order.
+
+  Raises:
+    EvaluationError: naming the first window that differs, is missing or is extra.
+  """
+  expected = (windows.video_ids[records], windows.ped_ids[records],
+              windows.scene_frames[records])
+  got = (predictions.video, predictions.ped, predictions.frame)
+  describe = lambda ids, i: f'video {ids[0][i]} ped {ids[1][i]} frame {ids[2][i]}'
+  common = min(len(records), len(predictions.video))
+  differs = np.zeros(common, bool)
+  for want, have in zip(expected, got):
+    differs |= want[:common] != have[:common]
+  if differs.any():
+    i = int(np.argmax(differs))
+    raise EvaluationError(f'{path}: window {i}: expected {describe(expected, i)}, got '
+                          f'{describe(got, i)} (windows must follow the order of {what}, '
+                          'SPEC §2)')
+  if len(predictions.video) < len(records):
+    raise EvaluationError(f'{path}: {len(predictions.video)} windows, {what} has '
+                          f'{len(records)}: window {common} ({describe(expected, common)}) '
+                          'is missing')
+  if len(predictions.video) > len(records):
+    raise EvaluationError(f'{path}: {len(predictions.video)} windows, {what} has '
+                          f'{len(records)}: window {common} ({describe(got, common)}) is extra')
 
 
 # --- Predictors ----------------------------------------------------------------------------
@@ -187,6 +357,17 @@ def constant_velocity_batch(batch: Batch, num_samples: int, ttst: bool, salt: in
   del num_samples, ttst, salt
   obs = jnp.asarray(batch['boxes'][:, :OBSERVED_STEPS], jnp.float32)
   return baselines.constant_velocity(obs)[:, None]
+
+
+def predictions_batch_fn(boxes: np.ndarray) -> PredictBatch:
+  """``PredictBatch`` reading (N, K, 45, 4) predicted boxes by the batches' ``index``, which
+  must be rows of ``boxes`` (the same K futures for every draw)."""
+
+  def predict_batch(batch: Batch, num_samples: int, ttst: bool, salt: int) -> np.ndarray:
+    del num_samples, ttst, salt
+    return boxes[np.maximum(batch['index'], 0)]  # padding (index -1) is masked out
+
+  return predict_batch
 
 
 def window_keys(seed: int, salt: int, index: jax.Array) -> jax.Array:
@@ -270,6 +451,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   parser.add_argument('--checkpoint', help='training workdir or checkpoint folder')
   parser.add_argument('--config', help='config file (default: the checkpoint\'s config.json)')
   parser.add_argument('--baseline', choices=['cv'], help='score constant velocity instead')
+  parser.add_argument('--predictions', help='score this predictions file (.npz, any method; '
+                      'see the module docstring) instead')
   parser.add_argument('--split', default='test', choices=['train', 'val', 'test'])
   parser.add_argument('--dataset', help='override config.data.name (jaad, pie, synthetic)')
   parser.add_argument('--data-dir', help='override config.data.data_dir (TFDS records)')
@@ -292,11 +475,48 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   return parser.parse_args(argv)
 
 
+def score_predictions(args: argparse.Namespace, config: ml_collections.ConfigDict | None
+                      ) -> tuple[str, dict[str, Any], pathlib.Path]:
+  """Scores ``--predictions`` against the windows of the split; returns like ``run``."""
+  path = pathlib.Path(args.predictions)
+  name = args.dataset or (config.data.name if config else None)
+  if name is None:
+    raise EvaluationError('--dataset: needed with --predictions (jaad, pie or synthetic)')
+  predictions = load_predictions(path)
+  data_dir = args.data_dir or (config.data.get('data_dir') if config else None)
+  windows = split_windows(name, args.split, data_root=args.data_root, data_dir=data_dir)
+  records = selected_records(len(windows), args)
+  what = f'the {name} {args.split} split'
+  if args.subset is not None:
+    what = f'--subset {args.subset} (seed {args.subset_seed}) of {what}'
+  elif len(records) < len(windows):
+    what = f'the first {len(records)} windows (--max-windows) of {what}'
+  check_window_ids(path, predictions, windows, records, what)
+  num_samples = predictions.boxes.shape[1]
+  # The KDE-NLL is fitted to all K futures of the file, when there are enough of them.
+  nll_samples = num_samples if args.nll_samples and num_samples >= args.nll_samples else 0
+  positions = np.arange(len(records))  # batch 'index' = row of the file
+  result = evaluate_batches(window_batches(windows.boxes[records], args.batch_size, positions),
+                            predictions_batch_fn(predictions.boxes), num_samples=num_samples,
+                            nll_samples=nll_samples,
+                            total=math.ceil(len(records) / args.batch_size))
+  settings = {'dataset': name, 'split': args.split, 'predictions': str(path),
+              'num_samples': num_samples, 'nll_samples': nll_samples,
+              'source': str(args.data_root or data_dir or 'synthetic generator'),
+              'max_windows': args.max_windows, 'batch_size': args.batch_size}
+  if args.subset is not None:
+    settings.update(subset=args.subset, subset_seed=args.subset_seed,
+                    subset_records=[int(i) for i in records])
+  prefix = pathlib.Path(args.output or path.with_name(f'{path.stem}_eval_{args.split}'))
+  write_results(prefix, path.name, result, settings)
+  return path.name, result, prefix
+
+
 def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
   """Evaluates as the flags say; returns (method name, metrics, output prefix)."""
   from goalnet_jax import predict
-  if (args.checkpoint is None) == (args.baseline is None):
-    raise EvaluationError('pass exactly one of --checkpoint and --baseline')
+  if sum(flag is not None for flag in (args.checkpoint, args.baseline, args.predictions)) != 1:
+    raise EvaluationError('pass exactly one of --checkpoint, --baseline and --predictions')
   for flag in ('num_samples', 'batch_size'):
     if getattr(args, flag) < 1:
       raise EvaluationError(f'--{flag.replace("_", "-")} must be positive')
@@ -305,6 +525,8 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
   if args.subset is not None and args.max_windows is not None:
     raise EvaluationError('pass at most one of --subset and --max-windows')
   config = load_config_file(args.config) if args.config else None
+  if args.predictions is not None:
+    return score_predictions(args, config)
   predictor = None
   if args.checkpoint:
     predictor = predict.Predictor(args.checkpoint, num_samples=args.num_samples,
@@ -340,11 +562,7 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
       raise EvaluationError('--data-root: annotations have no scenes; this model needs the '
                             'TFDS records built with clips')
     boxes = annotation_windows(name, args.data_root, args.split)
-    if args.subset is not None:
-      records = random_subset(len(boxes), args.subset, args.subset_seed)
-    else:
-      records = np.arange(len(boxes) if args.max_windows is None
-                          else min(len(boxes), args.max_windows))
+    records = selected_records(len(boxes), args)
     total_windows = len(records)
     batches = window_batches(boxes[records], args.batch_size, records)
     settings['source'] = args.data_root or 'synthetic generator'
