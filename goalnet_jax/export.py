@@ -70,7 +70,12 @@ def export_predictor(checkpoint: str, *, num_samples: int = 20, ttst: bool = Tru
   canvas = predictor.canvas()
 
   def predict_seeded(obs_boxes: jax.Array, seeds: jax.Array) -> dict[str, jax.Array]:
-    return predict.predict_fn(predictor.model, predictor.variables, predictor.bbox_variables,
+    # The weights become constants of the module; behind the barrier XLA compiles them as the
+    # arguments they are under Predictor, not folded into the bbox module's matmuls, which
+    # moved boxes by one float32 ulp (1.2e-4 px) from the checkpoint's.
+    variables, bbox_variables = jax.lax.optimization_barrier(
+        (predictor.variables, predictor.bbox_variables))
+    return predict.predict_fn(predictor.model, variables, bbox_variables,
                               obs_boxes, None, sampling.seed_keys(seeds),
                               num_samples=num_samples, ttst=ttst, scale=predictor.scale,
                               canvas=canvas, decode_chunk=decode_chunk)

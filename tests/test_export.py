@@ -14,6 +14,7 @@ import pytest
 from goalnet_jax import export, exported, predict
 
 import helpers
+from conftest import REPO_ROOT
 from test_predict import walking_tracks
 
 K = 4  # K and the batch sizes of test_predict: shapes compiled once per session
@@ -77,6 +78,7 @@ def test_loads_without_flax_and_predicts_like_the_checkpoint(workdir, exported_f
       np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-4, err_msg=key)
 
 
+@pytest.mark.slow
 def test_predict_cli_exported_writes_the_checkpoint_json(workdir, exported_file, tmp_path):
   tracks = tmp_path / 'tracks.json'
   tracks.write_text(json.dumps({
@@ -102,6 +104,27 @@ def test_predict_cli_exported_writes_the_checkpoint_json(workdir, exported_file,
   for a, b in zip(outputs['--exported', 3]['predictions'],
                   outputs['--exported', 2]['predictions']):
     np.testing.assert_allclose(b['boxes'], a['boxes'], rtol=1e-5, atol=1e-2)
+
+
+@pytest.mark.slow
+def test_released_model_exports_to_the_same_boxes(tmp_path):
+  # The shipped weights (unlike the tiny random ones) expose XLA folding constant weights into
+  # the bbox module's matmuls, one float32 ulp away from the checkpoint's boxes.
+  released = REPO_ROOT / 'checkpoints' / 'jaad_trajectory_only'
+  path = tmp_path / 'released.jaxexport'
+  assert export.main(['--checkpoint', str(released), '--out', str(path), '--num-samples',
+                      str(K)]) == 0
+  tracks = tmp_path / 'tracks.json'
+  tracks.write_text(json.dumps({'image_size': [1080, 1920], 'tracks': [
+      {'boxes': b.tolist()} for b in walking_tracks(2)]}))
+  results = []
+  for flag, model in (('--checkpoint', released), ('--exported', path)):
+    out = tmp_path / f'{flag[2:]}.json'
+    assert predict.main([flag, str(model), '--input', str(tracks), '--output', str(out),
+                         '--num-samples', str(K), '--batch-size', '2']) == 0
+    results.append(json.loads(out.read_text())['predictions'])
+  for want, got in zip(*results):
+    np.testing.assert_allclose(got['boxes'], want['boxes'], rtol=0, atol=1e-4)
 
 
 def test_several_platforms_lower_on_a_cpu_machine(workdir, tmp_path):
