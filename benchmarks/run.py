@@ -34,13 +34,14 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks import cases, report, timing
+from goalnet_jax import xla_defaults
 
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / 'results'
 SECTIONS = ('flops', 'train', 'inference', 'ops')
-# XLA:CPU runs convolutions through YNNPACK by default; its weight-gradient convolution (a
-# convolution whose window is the whole feature map) is several times slower than Eigen's.
-# This flag sends convolutions to Eigen (dots stay on YNNPACK). No effect on other platforms.
-EIGEN_CONVS_FLAG = '--xla_cpu_experimental_ynn_fusion_type=-individual_convolution'
+# XLA:CPU convolution libraries: goalnet_jax.xla_defaults picks Eigen unless XLA_FLAGS says
+# otherwise; --cpu-convs sets the choice explicitly for this run. No effect on other platforms.
+CPU_CONVS_FLAGS = {'eigen': xla_defaults.EIGEN_CONVOLUTIONS,
+                   'ynnpack': '--xla_cpu_experimental_ynn_fusion_type=+individual_convolution'}
 
 
 class BenchmarkError(Exception):
@@ -148,9 +149,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                       help=f'comma-separated subset of {",".join(cases.SCALES)} '
                            '(default: paper,reduced for training, paper for inference)')
   parser.add_argument('--batches', default=None, help='comma-separated batch sizes (default 1,8)')
-  parser.add_argument('--cpu-convs', default='eigen', choices=('eigen', 'ynnpack'),
-                      help='XLA:CPU convolution library (set through XLA_FLAGS before JAX starts '
-                           'its backend; see docs/performance.md)')
+  parser.add_argument('--cpu-convs', choices=tuple(CPU_CONVS_FLAGS),
+                      help='XLA:CPU convolution library, set through XLA_FLAGS before JAX starts '
+                           'its backend (default: XLA_FLAGS as given, else the package default, '
+                           'eigen; see docs/performance.md)')
   args = parser.parse_args(argv)
   split = lambda text: tuple(s for s in text.split(',') if s)
   args.sections = split(args.sections)
@@ -175,12 +177,15 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
   return args
 
 
-def select_cpu_convs(library: str) -> None:
-  """Adds or removes ``EIGEN_CONVS_FLAG`` in XLA_FLAGS (effective if no backend started yet)."""
-  flags = [f for f in os.environ.get('XLA_FLAGS', '').split() if f != EIGEN_CONVS_FLAG]
-  if library == 'eigen':
-    flags.append(EIGEN_CONVS_FLAG)
-  os.environ['XLA_FLAGS'] = ' '.join(flags)
+def select_cpu_convs(library: str | None) -> None:
+  """Sets XLA:CPU's convolution library in XLA_FLAGS (effective if no backend started yet);
+  None leaves XLA_FLAGS as it is."""
+  if library is None:
+    return
+  chosen = CPU_CONVS_FLAGS[library]
+  flags = [f for f in os.environ.get('XLA_FLAGS', '').split()
+           if xla_defaults.flag_name(f) != xla_defaults.flag_name(chosen)]
+  os.environ['XLA_FLAGS'] = ' '.join(flags + [chosen])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -57,6 +57,7 @@ import dataclasses
 import importlib.util
 import json
 import math
+import os
 import pathlib
 import sys
 import zipfile
@@ -423,8 +424,11 @@ def write_results(prefix: str | pathlib.Path, name: str, result: dict[str, Any],
   prefix.parent.mkdir(parents=True, exist_ok=True)
   json_path, md_path = prefix.with_name(prefix.name + '.json'), prefix.with_name(
       prefix.name + '.md')
-  json_path.write_text(json.dumps({'method': name, 'metrics': result, 'settings': settings},
-                                  indent=2) + '\n')
+  # Where the numbers were computed, e.g. which XLA:CPU flags the process ran with.
+  environment = {'jax': jax.__version__, 'device': jax.devices()[0].device_kind,
+                 'xla_flags': os.environ.get('XLA_FLAGS', '')}
+  json_path.write_text(json.dumps({'method': name, 'metrics': result, 'settings': settings,
+                                   'environment': environment}, indent=2) + '\n')
   md_path.write_text(markdown_table(name, result))
   return json_path, md_path
 
