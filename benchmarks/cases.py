@@ -195,11 +195,16 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   keys = jax.random.split(jax.random.key(2), batch)
   args = (variables, bbox_variables, obs_boxes, scene, keys)
   measurement = timing.measure(jax.jit(fn), args, iters=iters)
-  # XLA's cost analysis counts a loop body once: take the FLOPs of the unchunked program
-  # (compiled for its cost only, never run).
+  # XLA's cost analysis counts a loop body once: take the cost of the unchunked program
+  # (compiled for its cost only, never run) for one track, times the batch. Tracks are
+  # independent, so the FLOPs are the batch's to 0.02% (bytes: an upper bound, the weights
+  # counted per track); the unchunked program of a large batch would not fit on a GPU to
+  # autotune.
   whole = functools.partial(fn, decode_chunk=None)
-  measurement.flops, measurement.bytes_accessed = timing.cost(
-      jax.jit(whole).lower(*args).compile())
+  one_track = (variables, bbox_variables, obs_boxes[:1], None if scene is None else scene[:1],
+               keys[:1])
+  flops, accessed = timing.cost(jax.jit(whole).lower(*one_track).compile())
+  measurement.flops, measurement.bytes_accessed = batch * flops, batch * accessed
   fields = _case_fields(module, scale_name, batch, dtype, measurement, batch)
   fields['trajectories_per_s'] = fields.pop('items_per_s')
   fields['num_samples'] = num_samples
