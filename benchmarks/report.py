@@ -28,14 +28,16 @@ def cache_summary(results: dict[str, Any]) -> list[dict[str, Any]]:
   return rows
 
 
-def _table(header: list[str], rows: list[list[Any]]) -> str:
+def table(header: list[str], rows: list[list[Any]]) -> str:
+  """A Markdown table; floats to 4 significant digits."""
   fmt = lambda v: f'{v:.4g}' if isinstance(v, float) else str(v)
   lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
   lines += ['| ' + ' | '.join(fmt(v) for v in row) + ' |' for row in rows]
   return '\n'.join(lines) + '\n'
 
 
-def _mib(value: int | None) -> str:
+def mib(value: int | None) -> str:
+  """Bytes as MiB, '–' when unknown."""
   return '–' if not value else f'{value / 2 ** 20:.0f}'
 
 
@@ -61,40 +63,40 @@ def markdown(results: dict[str, Any]) -> str:
   if 'flops' in results:
     f = results['flops']
     parts.append(f"\n## Parameters and FLOPs per sample ({f['canvas'][1]}x{f['canvas'][0]})\n")
-    parts.append(_table(['module', 'params', 'XLA GFLOPs', 'XLA GMACs'],
+    parts.append(table(['module', 'params', 'XLA GFLOPs', 'XLA GMACs'],
                         [[k, v['params'], v['gflops'], v['gmacs']]
                          for k, v in f['modules'].items()]))
     parts.append('\nNext to the paper\'s Table 1 (its "FLOPs" are multiply-accumulates):\n\n')
-    parts.append(_table(['Table 1 row', 'params', 'XLA GMACs', 'paper G'],
+    parts.append(table(['Table 1 row', 'params', 'XLA GMACs', 'paper G'],
                         [[k, v['params'], v['gmacs'], v['paper_g']]
                          for k, v in f['table1'].items()]))
   if results.get('train'):
     parts.append('\n## Training step\n')
-    parts.append(_table(
+    parts.append(table(
         ['module', 'canvas', 'batch', 'samples/s', 'step s', 'compile s', 'GFLOP/step',
          'GFLOP/s', 'of peak', 'memory MiB'],
         [[e['module'], _canvas(e), e['batch'], e['samples_per_s'], e['median_s'], e['compile_s'],
           e['gflops'], e['gflops_per_s'], f"{100 * e['peak_fraction']:.0f}%",
-          _mib(e['memory_bytes'])] for e in results['train']]))
+          mib(e['memory_bytes'])] for e in results['train']]))
   if results.get('inference'):
     parts.append('\n## Inference (K futures per track; goals by TTST or top-k without '
                  'k-means)\n')
-    parts.append(_table(
+    parts.append(table(
         ['module', 'canvas', 'batch', 'K', 'goals', 's/trajectory', 'trajectories/s', 'batch s',
          'compile s', 'GFLOP/batch', 'of peak', 'memory MiB'],
         [[e['module'], _canvas(e), e['batch'], e['num_samples'], e['goals'],
           e['s_per_trajectory'],
           e['trajectories_per_s'], e['median_s'], e['compile_s'], e['gflops'],
-          f"{100 * e['peak_fraction']:.0f}%", _mib(e['memory_bytes'])]
+          f"{100 * e['peak_fraction']:.0f}%", mib(e['memory_bytes'])]
          for e in results['inference']]))
   if results.get('ops'):
     parts.append('\n## Ops alone\n')
-    parts.append(_table(['op', 'canvas', 'batch', 'ms', 'compile s', 'GFLOP'],
+    parts.append(table(['op', 'canvas', 'batch', 'ms', 'compile s', 'GFLOP'],
                         [[e['op'], _canvas(e), e['batch'], 1e3 * e['median_s'], e['compile_s'],
                           e['gflops']] for e in results['ops']]))
   if results.get('cache'):
     parts.append('\n## Frozen-trunk cache (training)\n')
-    parts.append(_table(['canvas', 'batch', 'full step s', 'cached step s', 'speed-up',
+    parts.append(table(['canvas', 'batch', 'full step s', 'cached step s', 'speed-up',
                          'time saved', 'KiB per cached scene'],
                         [[_canvas(e), e['batch'], e['full_step_s'], e['cached_step_s'],
                           e['speedup'], f"{100 * e['time_saved_fraction']:.0f}%",
