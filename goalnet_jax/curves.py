@@ -1,12 +1,13 @@
 """Learning curves from training workdirs, as a PNG.
 
   python -m goalnet_jax.curves workdir/a[=label] [workdir/b[=label] ...] --output curves.png
-      [--baseline-cmse 1569]
+      [--baseline-cmse 1569] [--target-cmse 146]
 
-Reads each workdir's ``metrics.jsonl`` and ``config.json``; plots the training loss and the
-validation C_MSE against the number of training windows seen (steps x batch size), one line
-per run, and optionally a horizontal line for a baseline C_MSE. Needs matplotlib
-(``pip install goalnet-jax[plot]``).
+Reads each workdir's ``metrics.jsonl`` and ``config.json``; plots the training loss, the
+validation C_MSE of deterministic decoding and, for runs that logged it (``train.score_every``),
+the benchmark's best-of-20 TTST C_MSE on the seeded validation subset, against the number of
+training windows seen (steps x batch size), one line per run, with optional horizontal lines
+for a baseline and a target C_MSE. Needs matplotlib (``pip install goalnet-jax[plot]``).
 """
 
 from __future__ import annotations
@@ -25,14 +26,14 @@ class CurvesError(Exception):
 
 
 def read_run(workdir: pathlib.Path) -> dict[str, list[tuple[float, float]]]:
-  """``{'train_loss': [(windows, loss)], 'cmse': [(windows, cmse)]}`` of one workdir."""
+  """``{'train_loss' | 'cmse' | 'score_cmse': [(windows, value)]}`` of one workdir."""
   metrics_path = workdir / checkpoints.METRICS_FILE
   if not metrics_path.is_file():
     raise CurvesError(f'{metrics_path}: no such file (is {workdir} a training workdir?)')
   config = checkpoints.load_config(workdir)
   batch = int(config.train.batch_size)
   # A resumed run repeats the steps after its last checkpoint: the later record of a step wins.
-  by_step: dict[str, dict[int, float]] = {'train_loss': {}, 'cmse': {}}
+  by_step: dict[str, dict[int, float]] = {'train_loss': {}, 'cmse': {}, 'score_cmse': {}}
   for line_number, line in enumerate(metrics_path.read_text().splitlines(), start=1):
     try:
       record: dict[str, Any] = json.loads(line)
@@ -50,27 +51,38 @@ def read_run(workdir: pathlib.Path) -> dict[str, list[tuple[float, float]]]:
 
 
 def plot(runs: dict[str, dict[str, list[tuple[float, float]]]], output: pathlib.Path, *,
-         baseline_cmse: float | None = None) -> None:
-  """Two panels (training loss; validation C_MSE, log scale) with one line per run."""
+         baseline_cmse: float | None = None, target_cmse: float | None = None) -> None:
+  """Panels (training loss; validation C_MSE, log scale; best of 20 when any run scored it),
+  one line per run."""
   try:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
   except ImportError:
     raise CurvesError('plotting needs matplotlib: pip install "goalnet-jax[plot]"') from None
-  fig, (loss_ax, cmse_ax) = plt.subplots(1, 2, figsize=(11, 4))
+  scored = any(curves['score_cmse'] for curves in runs.values())
+  fig, axes = plt.subplots(1, 3 if scored else 2, figsize=(16 if scored else 11, 4))
+  loss_ax, cmse_ax = axes[:2]
   for label, curves in runs.items():
     loss_ax.plot(*zip(*curves['train_loss']), label=label)
     if curves['cmse']:
       cmse_ax.plot(*zip(*curves['cmse']), marker='o', label=label)
-  if baseline_cmse is not None:
-    cmse_ax.axhline(baseline_cmse, color='grey', linestyle='--', label='constant velocity')
+    if scored and curves['score_cmse']:
+      axes[2].plot(*zip(*curves['score_cmse']), marker='o', label=label)
   # Log scales: recipes differ by orders of magnitude early on (e.g. the final-bias init).
   loss_ax.set(xlabel='training windows seen', ylabel='training loss (BCE x scale)',
               yscale='log', title='training loss')
   cmse_ax.set(xlabel='training windows seen', ylabel='validation C_MSE (px²)', yscale='log',
               title='validation C_MSE (deterministic decoding)')
-  for ax in (loss_ax, cmse_ax):
+  if scored:
+    axes[2].set(xlabel='training windows seen', ylabel='validation C_MSE (px²)', yscale='log',
+                title='best of 20 with TTST, seeded validation subset')
+  for ax in axes[1:]:
+    if baseline_cmse is not None:
+      ax.axhline(baseline_cmse, color='grey', linestyle='--', label='constant velocity')
+    if target_cmse is not None:
+      ax.axhline(target_cmse, color='black', linestyle=':', label='target')
+  for ax in axes:
     ax.grid(alpha=0.3)
     ax.legend()
   fig.tight_layout()
@@ -86,13 +98,15 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('--output', required=True, type=pathlib.Path, help='PNG to write')
   parser.add_argument('--baseline-cmse', type=float, default=None,
                       help='draw this C_MSE as a dashed line (e.g. constant velocity)')
+  parser.add_argument('--target-cmse', type=float, default=None,
+                      help='draw this C_MSE as a dotted line (e.g. the method to beat)')
   args = parser.parse_args(argv)
   try:
     runs = {}
     for spec in args.runs:
       path, _, label = spec.partition('=')
       runs[label or pathlib.Path(path).name] = read_run(pathlib.Path(path))
-    plot(runs, args.output, baseline_cmse=args.baseline_cmse)
+    plot(runs, args.output, baseline_cmse=args.baseline_cmse, target_cmse=args.target_cmse)
   except (CurvesError, checkpoints.CheckpointError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
