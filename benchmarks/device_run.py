@@ -429,6 +429,15 @@ class CompileTime:
       self.seconds += duration
 
 
+def periods_that_fit(seconds_left: float, every: int, steps_per_s: float, recurring_s: float,
+                     units: int) -> int:
+  """Whole validation periods of ``every`` steps that fit in ``seconds_left``, at the costs of
+  the last chunk of ``units`` periods: its steps at the steady rate and its ``recurring_s``
+  (restoring, tracing, validating, scoring, saving) shared by its periods."""
+  period_s = every / steps_per_s + recurring_s / units
+  return max(int(seconds_left // period_s), 0)
+
+
 VALIDATION_KEYS = ('step', 'epoch', 'windows_seen', 'val_loss', 'cmse', 'cfmse', 'cv_cmse',
                    'cv_cfmse', 'score_cmse', 'score_cfmse', 'lr')
 
@@ -479,8 +488,8 @@ def train_segment(section: dict[str, Any], config, workdir: pathlib.Path, minute
             f'{compiling.seconds:.1f} s, validation and the rest {recurring_s:.1f} s')
     if step < target:  # the recipe's epochs are done
       break
-    period_s = every / steps_per_s + recurring_s / units
-    units = int((deadline - time.perf_counter()) // period_s)
+    units = periods_that_fit(deadline - time.perf_counter(), every, steps_per_s, recurring_s,
+                             units)
   validations = [row for row in read_rows(metrics_path) if 'cmse' in row]
   if validations:
     best = min(validations, key=lambda row: row['cmse'])
@@ -492,8 +501,8 @@ def train_segment(section: dict[str, Any], config, workdir: pathlib.Path, minute
 # -------------------------------------------------------------------------------------- test
 
 
-def test_scores(section: dict[str, Any], workdir: pathlib.Path, data_dir: pathlib.Path,
-                out: pathlib.Path, windows: int, batch_size: int) -> None:
+def score_test_split(section: dict[str, Any], workdir: pathlib.Path, data_dir: pathlib.Path,
+                     out: pathlib.Path, windows: int, batch_size: int) -> None:
   """Best of 20 with TTST (the best-by-validation weights) and constant velocity on the same
   seeded test windows, as ``python -m goalnet_jax.evaluate --subset`` scores them."""
   from goalnet_jax import evaluate
@@ -763,8 +772,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> int:
                                                         session), skip=no_data)
   if 'test' in args.sections:
     untrained = None if (workdir / 'config.json').exists() else f'no training workdir {workdir}'
-    session.section('test', lambda s: test_scores(s, workdir, out / 'tfds', out,
-                                                  args.test_windows, plan.eval_batch_size),
+    session.section('test', lambda s: score_test_split(s, workdir, out / 'tfds', out,
+                                                       args.test_windows, plan.eval_batch_size),
                     skip=no_data or untrained)
   session.section('epoch', lambda s: epoch_times(s, session.results))
   session.log(f"wrote {out / (RESULTS_NAME + '.json')} and {out / (RESULTS_NAME + '.md')}")

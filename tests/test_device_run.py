@@ -3,6 +3,7 @@ and writes finite results and a training workdir that a second run resumes (not 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -125,3 +126,52 @@ def test_resuming_a_quick_workdir_at_full_size_is_refused(quick_run, capsys):
   err = capsys.readouterr().err
   assert 'was trained with another model' in err or 'data.scale' in err, err
   assert not (out / 'full').exists()
+
+
+def test_chunk_planning():
+  # 500 steps at 25 steps/s plus 10 s of validation per period: 30 s a period.
+  assert device_run.periods_that_fit(100, 500, 25.0, 10.0, 1) == 3
+  # A chunk of 4 periods shares its recurring cost between them.
+  assert device_run.periods_that_fit(100, 500, 25.0, 40.0, 4) == 3
+  assert device_run.periods_that_fit(-5, 500, 25.0, 10.0, 1) == 0
+  rows = [{'step': 20, 'train_hours': 0.01, 'train_loss': 1.0},
+          {'step': 20, 'train_hours': 0.01, 'cmse': 5.0},
+          {'step': 40, 'train_hours': 0.01 + 4 / 3600, 'train_loss': 1.0}]
+  (steps, seconds), = device_run.steady_intervals(rows)
+  assert steps == 20 and math.isclose(seconds, 4)
+
+
+def test_a_failing_speed_case_is_recorded_and_the_next_runs(tmp_path, monkeypatch):
+  def out_of_memory(*args, **kwargs):
+    raise RuntimeError('RESOURCE_EXHAUSTED: Out of memory allocating 68 GiB\n(details)')
+
+  measured = {'median_s': 0.5, 's_per_trajectory': 0.5, 'trajectories_per_s': 2.0,
+              'compile_s': 1.0, 'memory_bytes': 2 ** 20, 'gflops_per_s': 1.0,
+              'canvas': [288, 480], 'num_samples': 20}
+  monkeypatch.setattr(device_run.cases, 'train_case', out_of_memory)
+  monkeypatch.setattr(device_run.cases, 'inference_case', lambda *a, **k: dict(measured))
+  plan = dataclasses.replace(device_run.QUICK, speed_cases=(
+      device_run.SpeedCase('train', 'full', 32, 'float32'),
+      device_run.SpeedCase('predict', 'trajectory', 64, 'float32')))
+  run = device_run.Run(tmp_path, {'command': 'test', 'date_utc': 'now'})
+  section = run.section('speed', lambda s: device_run.speed(s, plan, 60.0, run))
+  assert section['status'] == 'ok'
+  failed, predicted = section['cases']
+  assert failed['error'] == 'RuntimeError: RESOURCE_EXHAUSTED: Out of memory allocating 68 GiB'
+  assert predicted['trajectories_per_s'] == 2.0 and predicted['peak_fraction'] > 0
+  text = (tmp_path / 'device_run.md').read_text()
+  assert '- train full batch 32 float32: RuntimeError: RESOURCE_EXHAUSTED' in text
+  assert json.loads((tmp_path / 'device_run.json').read_text())['sections']['speed'] == section
+
+
+def test_a_failing_section_is_recorded(tmp_path):
+  run = device_run.Run(tmp_path, {'command': 'test', 'date_utc': 'now'})
+
+  def broken(section):
+    section['partial'] = 1
+    raise ValueError('no records\nsecond line')
+
+  section = run.section('data', broken)
+  assert section['status'] == 'error' and section['error'] == 'ValueError: no records'
+  assert section['partial'] == 1 and section['wall_s'] >= 0
+  assert '**data: error** — ValueError: no records' in (tmp_path / 'device_run.md').read_text()
