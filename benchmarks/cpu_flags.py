@@ -40,10 +40,10 @@ def worker(scale: str, train_batch: int, infer_batch: int, iters: int) -> dict[s
 
 def run_setting(setting: str, scale: str, iters: int) -> dict[str, Any]:
   from benchmarks import run
+  from goalnet_jax import xla_defaults
   env = dict(os.environ)
-  flags = [f for f in env.get('XLA_FLAGS', '').split()
-           if not f.startswith('--xla_cpu_experimental_ynn_fusion_type')]
-  env['XLA_FLAGS'] = ' '.join(flags + [run.CPU_CONVS_FLAGS[setting]])
+  env['XLA_FLAGS'] = xla_defaults.with_default(env.get('XLA_FLAGS', ''),
+                                               run.CPU_CONVS_FLAGS[setting])
   train_batch, infer_batch = BATCHES[scale]
   out = subprocess.run(
       [sys.executable, '-m', 'benchmarks.cpu_flags', '--worker', scale, '--iters', str(iters),

@@ -34,14 +34,15 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks import cases, report, timing
-from goalnet_jax import xla_defaults
+from goalnet_jax import geometry, xla_defaults
 
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / 'results'
 SECTIONS = ('flops', 'train', 'inference', 'ops')
-# XLA:CPU convolution libraries: goalnet_jax.xla_defaults picks Eigen unless XLA_FLAGS says
-# otherwise; --cpu-convs sets the choice explicitly for this run. No effect on other platforms.
+# XLA:CPU convolution libraries: by default goalnet_jax.xla_defaults picks the faster one for
+# the largest canvas of the run (unless XLA_FLAGS says otherwise); --cpu-convs sets it for this
+# run. No effect on other platforms.
 CPU_CONVS_FLAGS = {'eigen': xla_defaults.EIGEN_CONVOLUTIONS,
-                   'ynnpack': '--xla_cpu_experimental_ynn_fusion_type=+individual_convolution'}
+                   'ynnpack': xla_defaults.YNNPACK_CONVOLUTIONS}
 
 
 class BenchmarkError(Exception):
@@ -177,15 +178,15 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
   return args
 
 
-def select_cpu_convs(library: str | None) -> None:
-  """Sets XLA:CPU's convolution library in XLA_FLAGS (effective if no backend started yet);
-  None leaves XLA_FLAGS as it is."""
+def select_cpu_convs(library: str | None, scales: tuple[str, ...] = ()) -> None:
+  """Sets XLA:CPU's convolution library in XLA_FLAGS (effective if no backend started yet):
+  ``library`` if given, else the package default for the largest canvas of ``scales``."""
   if library is None:
+    canvases = [geometry.padded_size(*geometry.JAAD_IMAGE_SIZE, cases.SCALES[s]) for s in scales]
+    xla_defaults.apply(max(canvases, key=lambda c: c[0] * c[1]) if canvases else None)
     return
-  chosen = CPU_CONVS_FLAGS[library]
-  flags = [f for f in os.environ.get('XLA_FLAGS', '').split()
-           if xla_defaults.flag_name(f) != xla_defaults.flag_name(chosen)]
-  os.environ['XLA_FLAGS'] = ' '.join(flags + [chosen])
+  os.environ['XLA_FLAGS'] = xla_defaults.with_default(os.environ.get('XLA_FLAGS', ''),
+                                                      CPU_CONVS_FLAGS[library])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -195,7 +196,8 @@ def main(argv: list[str] | None = None) -> int:
   except BenchmarkError as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
-  select_cpu_convs(args.cpu_convs)
+  planned = plan(args.quick, args.sections, args.modules, args.scales, args.batches)
+  select_cpu_convs(args.cpu_convs, planned['train_scales'] + planned['infer_scales'])
   results = run(args, argv)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)

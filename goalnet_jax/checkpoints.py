@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import ml_collections
 import orbax.checkpoint as ocp
 
+from goalnet_jax import geometry, xla_defaults
+
 CONFIG_FILE = 'config.json'
 METRICS_FILE = 'metrics.jsonl'
 PERIODIC_DIR = 'checkpoints'
@@ -161,6 +163,8 @@ def load_for_inference(path: str | pathlib.Path
     raise CheckpointError(f'{path}: no such file or directory')
   workdir = _find_workdir(path)
   config = load_config(workdir)
+  # Before the restore below starts JAX's backend: the CPU convolutions for this canvas.
+  xla_defaults.apply(geometry.padded_size(*config.data.image_size, config.data.scale))
   step = None
   if path.name.isdigit() and path != workdir:
     path, step = path.parent, int(path.name)

@@ -46,6 +46,8 @@ import jax
 import numpy as np
 from jax import export as jax_export
 
+from goalnet_jax import xla_defaults
+
 FORMAT = 'goalnet-jax-exported'
 FORMAT_VERSION = 1
 OBSERVED_STEPS = 15
@@ -195,6 +197,7 @@ def load(path: str | pathlib.Path) -> ExportedPredictor:
   except (UnicodeDecodeError, json.JSONDecodeError):
     metadata = None
   metadata = _check_metadata(metadata, path)
+  xla_defaults.apply(metadata['canvas'])  # before the first call starts JAX's backend
   try:
     exported = jax_export.deserialize(bytearray(serialized))
   except Exception as e:  # flatbuffers and jax raise many kinds on damaged bytes

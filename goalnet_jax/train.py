@@ -45,6 +45,7 @@ from goalnet_jax import losses
 from goalnet_jax import metrics as metrics_lib
 from goalnet_jax import parallel
 from goalnet_jax import train_bbox
+from goalnet_jax import xla_defaults
 # Shared with train_bbox; imported by name so that train.TrainingError etc. keep working.
 from goalnet_jax.training_common import MetricsWriter, TrainingError, ensure_dataset
 
@@ -645,9 +646,11 @@ def main(argv: list[str]) -> int:
   # Orbax logs every save at INFO; progress is in the bars and metrics.jsonl.
   logging.set_verbosity(logging.WARNING)
   flags_ = flags.FLAGS
+  config = flags_.config
+  # Before anything starts JAX's backend: the CPU convolutions for this canvas.
+  xla_defaults.apply(canvas_size(config))
   parallel.initialize_distributed(flags_.coordinator_address, flags_.num_processes,
                                   flags_.process_id)
-  config = flags_.config
   workdir = pathlib.Path(flags_.workdir or f'workdir/{config.data.name}')
   start = time.perf_counter()
   try:

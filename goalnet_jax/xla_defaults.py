@@ -1,16 +1,24 @@
 """The XLA:CPU settings measured fastest for GoalNet, applied before JAX starts its backend.
 
-XLA reads ``XLA_FLAGS`` once, when the first backend starts, so a flag exported after that has
-no effect. Importing ``goalnet_jax`` (which every entry point does before its first JAX
-computation) adds ``DEFAULT_FLAGS`` to ``XLA_FLAGS``, except a flag the user's ``XLA_FLAGS``
-already sets in any way: the user's value always wins. On GPU and TPU the flags do nothing.
+XLA reads ``XLA_FLAGS`` once, when the first backend starts, so a flag set after that has no
+effect. XLA:CPU runs convolutions through YNNPACK by default; Eigen's are faster for GoalNet
+from the 1/16 canvas (96x128) up and YNNPACK's at the demo's 64x64 (measured side by side with
+``python -m benchmarks.cpu_flags``, numbers in docs/performance.md):
 
-Why these flags (measured side by side with ``python -m benchmarks.cpu_flags``, numbers in
-docs/performance.md): XLA:CPU sends convolutions to YNNPACK by default, whose weight-gradient
-convolution (a window as large as the feature map) is slow; Eigen's is faster for GoalNet's
-training step and TTST prediction at every canvas this project uses (demo 1/32, 1/16, 1/4).
-Set ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=+individual_convolution`` to keep
-YNNPACK's convolutions.
+============  ===============  =====================  ============================
+canvas        scale            train step (Eigen)     TTST prediction (Eigen)
+============  ===============  =====================  ============================
+64x64         1/32 (demo)      0.94x YNNPACK's speed  0.83x
+96x128        1/16 (jaad_cpu)  1.64x                  1.36x
+288x480       0.25 (paper)     see docs/performance.md
+============  ===============  =====================  ============================
+
+So importing ``goalnet_jax`` sets Eigen convolutions (the large-canvas default), and the entry
+points that know their canvas before their first computation call ``apply(canvas)``: training
+(from its config), loading a model for inference (``checkpoints.load_for_inference``, used by
+``evaluate``, ``predict`` and ``visualize``), the exported predictor, ``benchmarks.run`` and
+``data_prep.trunk_cache``. A convolution flag in the ``XLA_FLAGS`` the process started with is
+the user's choice and is never changed. On GPU and TPU these flags do nothing.
 
 This module imports nothing but ``os``: it must not start a backend.
 """
@@ -18,9 +26,16 @@ This module imports nothing but ``os``: it must not start a backend.
 from __future__ import annotations
 
 import os
+from typing import Sequence
 
-EIGEN_CONVOLUTIONS = '--xla_cpu_experimental_ynn_fusion_type=-individual_convolution'
-DEFAULT_FLAGS = (EIGEN_CONVOLUTIONS,)
+CONVOLUTION_FLAG = '--xla_cpu_experimental_ynn_fusion_type'
+EIGEN_CONVOLUTIONS = f'{CONVOLUTION_FLAG}=-individual_convolution'
+YNNPACK_CONVOLUTIONS = f'{CONVOLUTION_FLAG}=+individual_convolution'
+# Canvases of at least this many pixels use Eigen convolutions: between the demo's 64x64 (4,096;
+# YNNPACK faster) and 1/16's 96x128 (12,288; Eigen faster).
+EIGEN_MIN_PIXELS = 8192
+# XLA_FLAGS as the process started (before this package changed it): the user's own flags.
+USER_XLA_FLAGS = os.environ.get('XLA_FLAGS', '')
 
 
 def flag_name(flag: str) -> str:
@@ -28,13 +43,25 @@ def flag_name(flag: str) -> str:
   return flag.split('=', 1)[0]
 
 
-def with_defaults(xla_flags: str, defaults: tuple[str, ...] = DEFAULT_FLAGS) -> str:
-  """``xla_flags`` followed by each default flag whose name it does not set."""
-  given = xla_flags.split()
-  names = {flag_name(flag) for flag in given}
-  return ' '.join(given + [flag for flag in defaults if flag_name(flag) not in names])
+def convolution_flag(canvas: Sequence[int] | None = None) -> str:
+  """The faster convolution library's flag for a ``(height, width)`` canvas (None: large)."""
+  if canvas is not None and canvas[0] * canvas[1] < EIGEN_MIN_PIXELS:
+    return YNNPACK_CONVOLUTIONS
+  return EIGEN_CONVOLUTIONS
 
 
-def apply() -> None:
-  """Adds the defaults to ``os.environ['XLA_FLAGS']`` (effective if no backend started yet)."""
-  os.environ['XLA_FLAGS'] = with_defaults(os.environ.get('XLA_FLAGS', ''))
+def with_default(xla_flags: str, default: str, user_flags: str = '') -> str:
+  """``xla_flags`` with ``default`` in place of any flag of its name, unless ``user_flags``
+  (the user's own XLA_FLAGS) set that name: then ``xla_flags`` unchanged."""
+  name = flag_name(default)
+  if name in {flag_name(flag) for flag in user_flags.split()}:
+    return xla_flags
+  kept = [flag for flag in xla_flags.split() if flag_name(flag) != name]
+  return ' '.join(kept + [default])
+
+
+def apply(canvas: Sequence[int] | None = None) -> None:
+  """Sets the convolution library for ``canvas`` in ``os.environ['XLA_FLAGS']`` (effective if
+  no backend started yet; the user's own choice stands)."""
+  os.environ['XLA_FLAGS'] = with_default(os.environ.get('XLA_FLAGS', ''),
+                                         convolution_flag(canvas), USER_XLA_FLAGS)

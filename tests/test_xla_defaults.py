@@ -1,4 +1,4 @@
-"""The fast XLA:CPU defaults: set by importing the package, never over a user's own flag."""
+"""The fast XLA:CPU defaults: chosen by canvas, set before the backend, never over the user's."""
 
 from __future__ import annotations
 
@@ -10,41 +10,58 @@ import sys
 import pytest
 
 from goalnet_jax import xla_defaults
+from tests import helpers
 from tests.conftest import REPO_ROOT
 
 EIGEN = xla_defaults.EIGEN_CONVOLUTIONS
-YNNPACK = '--xla_cpu_experimental_ynn_fusion_type=+individual_convolution'
+YNNPACK = xla_defaults.YNNPACK_CONVOLUTIONS
 
 
-def test_defaults_are_added_after_the_users_flags():
-  assert xla_defaults.with_defaults('') == EIGEN
-  assert xla_defaults.with_defaults('--xla_dump_to=/tmp/x') == f'--xla_dump_to=/tmp/x {EIGEN}'
+@pytest.mark.parametrize('canvas, expected', [
+    (None, EIGEN), ((64, 64), YNNPACK), ((64, 96), YNNPACK), ((96, 128), EIGEN),
+    ((288, 480), EIGEN)])
+def test_the_convolution_library_follows_the_canvas(canvas, expected):
+  assert xla_defaults.convolution_flag(canvas) == expected
 
 
-def test_a_flag_the_user_sets_is_kept_as_given():
-  assert xla_defaults.with_defaults(YNNPACK) == YNNPACK
-  assert xla_defaults.with_defaults(f'--a=1 {YNNPACK} --b') == f'--a=1 {YNNPACK} --b'
-  assert xla_defaults.with_defaults(EIGEN) == EIGEN  # not added twice
+def test_the_default_replaces_only_its_own_flag():
+  assert xla_defaults.with_default('', EIGEN) == EIGEN
+  assert xla_defaults.with_default('--xla_dump_to=/tmp/x', EIGEN) == f'--xla_dump_to=/tmp/x {EIGEN}'
+  assert xla_defaults.with_default(f'--a=1 {EIGEN} --b', YNNPACK) == f'--a=1 --b {YNNPACK}'
 
 
-def test_applying_twice_changes_nothing(monkeypatch):
-  monkeypatch.setenv('XLA_FLAGS', '--xla_dump_to=/tmp/x')
-  xla_defaults.apply()
-  once = os.environ['XLA_FLAGS']
-  xla_defaults.apply()
-  assert os.environ['XLA_FLAGS'] == once == f'--xla_dump_to=/tmp/x {EIGEN}'
+def test_a_flag_the_user_started_with_is_kept_as_given():
+  assert xla_defaults.with_default(YNNPACK, EIGEN, user_flags=YNNPACK) == YNNPACK
+  assert xla_defaults.with_default(f'--a=1 {YNNPACK}', EIGEN,
+                                   user_flags=f'--a=1 {YNNPACK}') == f'--a=1 {YNNPACK}'
 
 
-def _cli_xla_flags(tmp_path, xla_flags: str | None) -> str:
+def test_apply_sets_the_flag_for_the_canvas(monkeypatch):
+  monkeypatch.setattr(xla_defaults, 'USER_XLA_FLAGS', '--xla_dump_to=/tmp/x')
+  monkeypatch.setenv('XLA_FLAGS', f'--xla_dump_to=/tmp/x {EIGEN}')
+  xla_defaults.apply((64, 64))
+  assert os.environ['XLA_FLAGS'] == f'--xla_dump_to=/tmp/x {YNNPACK}'
+  xla_defaults.apply((96, 128))
+  xla_defaults.apply((96, 128))
+  assert os.environ['XLA_FLAGS'] == f'--xla_dump_to=/tmp/x {EIGEN}'
+  monkeypatch.setattr(xla_defaults, 'USER_XLA_FLAGS', YNNPACK)
+  monkeypatch.setenv('XLA_FLAGS', YNNPACK)
+  xla_defaults.apply((288, 480))
+  assert os.environ['XLA_FLAGS'] == YNNPACK
+
+
+def _cli_xla_flags(tmp_path, args: list[str], xla_flags: str | None) -> str:
   """XLA_FLAGS that an ``evaluate`` CLI process ran its computation with (from its JSON)."""
   env = {k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}
   if xla_flags is not None:
     env['XLA_FLAGS'] = xla_flags
-  prefix = tmp_path / 'cv'
-  subprocess.run([sys.executable, '-m', 'goalnet_jax.evaluate', '--baseline', 'cv',
-                  '--dataset', 'synthetic', '--split', 'val', '--output', str(prefix)],
+  prefix = tmp_path / 'result'
+  subprocess.run([sys.executable, '-m', 'goalnet_jax.evaluate', *args, '--output', str(prefix)],
                  cwd=REPO_ROOT, env=env, check=True, capture_output=True, text=True)
   return json.loads(prefix.with_suffix('.json').read_text())['environment']['xla_flags']
+
+
+BASELINE = ['--baseline', 'cv', '--dataset', 'synthetic', '--split', 'val']
 
 
 @pytest.mark.parametrize('users, expected', [
@@ -52,6 +69,15 @@ def _cli_xla_flags(tmp_path, xla_flags: str | None) -> str:
     ('--xla_cpu_enable_fast_math=false', f'--xla_cpu_enable_fast_math=false {EIGEN}'),
     (YNNPACK, YNNPACK),
 ])
-def test_a_cli_process_runs_with_the_defaults_unless_the_user_set_the_flag(
+def test_a_cli_process_runs_with_the_default_unless_the_user_set_the_flag(
     tmp_path, users, expected):
-  assert _cli_xla_flags(tmp_path, users) == expected
+  assert _cli_xla_flags(tmp_path, BASELINE, users) == expected
+
+
+@pytest.mark.parametrize('users, expected', [(None, YNNPACK), (EIGEN, EIGEN)])
+def test_evaluating_a_small_canvas_model_picks_ynnpack_unless_the_user_chose(
+    tmp_path, users, expected):
+  workdir = helpers.make_workdir(tmp_path / 'model')  # a 64x96 canvas
+  args = ['--checkpoint', str(workdir), '--dataset', 'synthetic', '--split', 'val',
+          '--max-windows', '2', '--num-samples', '2', '--nll-samples', '0', '--batch-size', '2']
+  assert _cli_xla_flags(tmp_path, args, users) == expected
