@@ -10,7 +10,7 @@ canvas        scale            train step (Eigen)     TTST prediction (Eigen)
 ============  ===============  =====================  ============================
 64x64         1/32 (demo)      0.94x YNNPACK's speed  0.83x
 96x128        1/16 (jaad_cpu)  1.64x                  1.36x
-288x480       0.25 (paper)     see docs/performance.md
+288x480       0.25 (paper)     1.31x                  1.42x
 ============  ===============  =====================  ============================
 
 So importing ``goalnet_jax`` sets Eigen convolutions (the large-canvas default), and the entry
