@@ -26,14 +26,16 @@ class CurvesError(Exception):
 
 
 def read_run(workdir: pathlib.Path) -> dict[str, list[tuple[float, float]]]:
-  """``{'train_loss' | 'cmse' | 'score_cmse': [(windows, value)]}`` of one workdir."""
+  """``{'train_loss' | 'cmse' | 'score_cmse' | 'score_cv_cmse': [(windows, value)]}`` of one
+  workdir."""
   metrics_path = workdir / checkpoints.METRICS_FILE
   if not metrics_path.is_file():
     raise CurvesError(f'{metrics_path}: no such file (is {workdir} a training workdir?)')
   config = checkpoints.load_config(workdir)
   batch = int(config.train.batch_size)
   # A resumed run repeats the steps after its last checkpoint: the later record of a step wins.
-  by_step: dict[str, dict[int, float]] = {'train_loss': {}, 'cmse': {}, 'score_cmse': {}}
+  by_step: dict[str, dict[int, float]] = {'train_loss': {}, 'cmse': {}, 'score_cmse': {},
+                                          'score_cv_cmse': {}}
   for line_number, line in enumerate(metrics_path.read_text().splitlines(), start=1):
     try:
       record: dict[str, Any] = json.loads(line)
@@ -68,7 +70,10 @@ def plot(runs: dict[str, dict[str, list[tuple[float, float]]]], output: pathlib.
     if curves['cmse']:
       cmse_ax.plot(*zip(*curves['cmse']), marker='o', label=label)
     if scored and curves['score_cmse']:
-      axes[2].plot(*zip(*curves['score_cmse']), marker='o', label=label)
+      line, = axes[2].plot(*zip(*curves['score_cmse']), marker='o', label=label)
+      if curves['score_cv_cmse']:  # constant velocity on the run's own scoring windows
+        axes[2].axhline(curves['score_cv_cmse'][-1][1], color=line.get_color(), linestyle='--',
+                        alpha=0.6, label=f'constant velocity ({label} windows)')
   # Log scales: recipes differ by orders of magnitude early on (e.g. the final-bias init).
   loss_ax.set(xlabel='training windows seen', ylabel='training loss (BCE x scale)',
               yscale='log', title='training loss')
@@ -77,9 +82,9 @@ def plot(runs: dict[str, dict[str, list[tuple[float, float]]]], output: pathlib.
   if scored:
     axes[2].set(xlabel='training windows seen', ylabel='validation C_MSE (px²)', yscale='log',
                 title='best of 20 with TTST, seeded validation subset')
+  if baseline_cmse is not None:
+    cmse_ax.axhline(baseline_cmse, color='grey', linestyle='--', label='constant velocity')
   for ax in axes[1:]:
-    if baseline_cmse is not None:
-      ax.axhline(baseline_cmse, color='grey', linestyle='--', label='constant velocity')
     if target_cmse is not None:
       ax.axhline(target_cmse, color='black', linestyle=':', label='target')
   for ax in axes:
@@ -97,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('runs', nargs='+', help='training workdirs, each optionally =label')
   parser.add_argument('--output', required=True, type=pathlib.Path, help='PNG to write')
   parser.add_argument('--baseline-cmse', type=float, default=None,
-                      help='draw this C_MSE as a dashed line (e.g. constant velocity)')
+                      help='draw this C_MSE on the validation panel as a dashed line (e.g. '
+                           'constant velocity; the best-of-20 panel draws the runs\' own)')
   parser.add_argument('--target-cmse', type=float, default=None,
                       help='draw this C_MSE as a dotted line (e.g. the method to beat)')
   args = parser.parse_args(argv)

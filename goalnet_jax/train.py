@@ -444,7 +444,7 @@ def score(state: TrainState, model, config: ml_collections.ConfigDict, batches: 
   The numbers equal ``python -m goalnet_jax.evaluate --checkpoint W --split <eval_split>
   --subset <score_windows> --subset-seed <score_seed> --num-samples <score_samples>`` on these
   weights (same sampling keys); only the centre metrics are kept, since the bbox module is
-  trained after GoalNet.
+  trained after GoalNet. Constant velocity's figures on the same windows come with them.
   """
   from goalnet_jax import evaluate as evaluate_lib
   from goalnet_jax import predict
@@ -462,7 +462,10 @@ def score(state: TrainState, model, config: ml_collections.ConfigDict, batches: 
   result = evaluate_lib.evaluate_batches(batches, predict_batch,
                                          num_samples=config.train.score_samples, ttst=True,
                                          total=len(batches), leave=False)
-  return {'score_cmse': result['cmse'], 'score_cfmse': result['cfmse']}
+  baseline = evaluate_lib.evaluate_batches(batches, evaluate_lib.constant_velocity_batch,
+                                           num_samples=1, total=len(batches), leave=False)
+  return {'score_cmse': result['cmse'], 'score_cfmse': result['cfmse'],
+          'score_cv_cmse': baseline['cmse'], 'score_cv_cfmse': baseline['cfmse']}
 
 
 # ----------------------------------------------------------------------------------- logging

@@ -23,14 +23,14 @@ def test_reads_windows_seen_and_writes_png(tmp_path):
       {'step': 10, 'epoch': 0, 'train_loss': 2.5},
       {'step': 20, 'epoch': 0, 'train_loss': 2.0},
       {'step': 20, 'epoch': 0, 'val_loss': 2.1, 'cmse': 5000.0, 'cfmse': 9000.0,
-       'score_cmse': 700.0, 'score_cfmse': 1500.0},
+       'score_cmse': 700.0, 'score_cfmse': 1500.0, 'score_cv_cmse': 900.0},
       # Resumed from the step-10 checkpoint: step 20 again; then the bbox stage's own epochs.
       {'step': 20, 'epoch': 0, 'train_loss': 1.9},
       {'step': 30, 'epoch': 0, 'train_loss': 1.5},
       {'step': 1, 'stage': 'bbox', 'epoch': 0, 'train_loss': 40.0}])
   data = curves.read_run(run)
   assert data == {'train_loss': [(80, 2.5), (160, 1.9), (240, 1.5)], 'cmse': [(160, 5000.0)],
-                  'score_cmse': [(160, 700.0)]}
+                  'score_cmse': [(160, 700.0)], 'score_cv_cmse': [(160, 900.0)]}
   output = tmp_path / 'out' / 'curves.png'
   assert curves.main([f'{run}=mine', '--output', str(output), '--baseline-cmse', '1569',
                       '--target-cmse', '146']) == 0

@@ -132,6 +132,31 @@ def test_mid_epoch_validation_only_records(data_dir, tmp_path):
   assert best.all_steps() == [best_step]
 
 
+def test_scoring_during_training_equals_evaluate_on_the_same_weights(data_dir, tmp_path):
+  from goalnet_jax import evaluate
+  config = small_config(data_dir)
+  config.train.score_every = 5
+  config.train.score_windows = 8
+  config.train.num_train_steps = 10
+  train.train_and_evaluate(config, tmp_path / 'run')
+  lines = [json.loads(l) for l in (tmp_path / 'run' / 'metrics.jsonl').read_text().splitlines()]
+  assert all(l['windows_seen'] == l['step'] * 4 and l['train_hours'] > 0 for l in lines)
+  hours = [l['train_hours'] for l in lines]
+  assert hours == sorted(hours)
+  scored = [l for l in lines if 'score_cmse' in l]
+  assert [l['step'] for l in scored] == [5, 10]
+  assert all(l['score_cv_cmse'] > 0 for l in scored)
+  prefix = tmp_path / 'eval'
+  assert evaluate.main([
+      '--checkpoint', str(tmp_path / 'run' / checkpoints.PERIODIC_DIR / '10'),
+      '--data-dir', str(data_dir), '--split', config.data.eval_split, '--subset', '8',
+      '--subset-seed', '0', '--nll-samples', '0', '--batch-size', '8',
+      '--output', str(prefix)]) == 0
+  result = json.loads(prefix.with_suffix('.json').read_text())['metrics']
+  np.testing.assert_allclose([scored[-1]['score_cmse'], scored[-1]['score_cfmse']],
+                             [result['cmse'], result['cfmse']], rtol=1e-5)
+
+
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
   config = small_config(data_dir)
   original = train.train_batches
