@@ -33,6 +33,9 @@ Keys:
     subset of eval_split: best of train.score_samples with TTST, C_MSE and CF_MSE
     (train.score_windows windows drawn with seed train.score_seed; the same numbers as
     ``evaluate --split val --subset N --subset-seed S`` on those weights).
+  train.best_metric: what ranks the weights kept in workdir/best/ (lowest wins): 'cmse' (the
+    deterministic validation C_MSE, every validation) or 'score_cmse' (the best-of-20 score,
+    only at the steps that score; needs score_every > 0).
   train.eval_batch_size / async_checkpointing.
   bbox.*: the bbox stage (Adam lr, batch, epochs, SmoothL1 beta, early-dropout p0 and epochs).
 """
@@ -104,6 +107,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.score_windows = 300
   config.train.score_seed = 0
   config.train.score_samples = 20
+  config.train.best_metric = 'cmse'
   config.train.max_to_keep = 2
   config.train.eval_batch_size = 8
   config.train.async_checkpointing = True

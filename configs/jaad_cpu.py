@@ -41,6 +41,9 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.checkpoint_every = 250
   config.train.eval_every = 500
   config.train.score_every = 1000
+  # The benchmark's own figure picks the shipped weights: after the learning-rate step the
+  # deterministic C_MSE and the best of 20 disagree (update 2,123: 1,609 / 349; 3,000: 1,786 / 289).
+  config.train.best_metric = 'score_cmse'
   config.train.eval_batch_size = 32
   config.bbox.num_epochs = 500
   config.bbox.dropout_epochs = 60

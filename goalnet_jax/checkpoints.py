@@ -180,7 +180,8 @@ def load_for_inference(path: str | pathlib.Path
   return config, variables, bbox_variables
 
 
-def _latest_meta(directory: pathlib.Path) -> tuple[int, dict[str, Any]]:
+def latest_meta(directory: pathlib.Path) -> tuple[int, dict[str, Any]]:
+  """(step, meta) of the best (else latest) checkpoint of a variables folder, read-only."""
   with _read_only_manager(directory) as mngr:
     step = mngr.best_step()
     step = mngr.latest_step() if step is None else step
@@ -204,13 +205,15 @@ def export_for_inference(workdir: str | pathlib.Path, dest: str | pathlib.Path, 
   if data_dir is not None:
     config.data.data_dir = data_dir
   save_config(config, dest)
-  # (folder, variables, the metric train.py / train_bbox.py rank that folder by)
-  parts = [(BEST_DIR, variables, 'cmse')]
+  # (folder, variables, the metric train.py / train_bbox.py rank that folder by; best/ says
+  # which in its meta, 'cmse' before train.best_metric existed)
+  parts = [(BEST_DIR, variables, None)]
   if bbox_variables is not None:
     parts.append((BBOX_DIR, bbox_variables, 'val_loss'))
   for name, item, best_metric in parts:
     has_source = (workdir / name).exists() and any((workdir / name).iterdir())
-    step, meta = _latest_meta(workdir / name) if has_source else (0, {})
+    step, meta = latest_meta(workdir / name) if has_source else (0, {})
+    best_metric = best_metric or meta.get('ranked_by', 'cmse')
     metric = meta.get('metrics', {}).get(best_metric)
     ranked = metric is not None
     with manager(dest / name, max_to_keep=1, async_save=False,

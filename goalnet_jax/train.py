@@ -54,6 +54,8 @@ NUM_FUTURE = 45
 FROZEN = 'frozen'
 TRAINABLE = 'trainable'
 FROZEN_MODULES = ('trunk',)
+# What may rank workdir/best/ (train.best_metric): deterministic validation or the score.
+BEST_METRICS = ('cmse', 'score_cmse')
 
 
 @flax.struct.dataclass
@@ -490,6 +492,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     The validation metrics of the last epoch (val_loss, cmse, cfmse, cv_cmse, cv_cfmse).
   """
   workdir = pathlib.Path(workdir)
+  best_metric = config.train.best_metric
+  if best_metric not in BEST_METRICS:
+    raise TrainingError(f'train.best_metric: {best_metric!r} is not one of {BEST_METRICS}')
+  if best_metric == 'score_cmse' and config.train.score_every <= 0:
+    raise TrainingError("train.best_metric 'score_cmse' needs train.score_every > 0")
+  best_dir = workdir / checkpoints.BEST_DIR
+  if best_dir.exists() and any(best_dir.iterdir()):
+    # Weights ranked by one metric cannot be compared with another's (folders written before
+    # train.best_metric existed were ranked by 'cmse').
+    ranked_by = checkpoints.latest_meta(best_dir)[1].get('ranked_by', 'cmse')
+    if ranked_by != best_metric:
+      raise TrainingError(f'{best_dir} holds weights ranked by {ranked_by!r}, not by '
+                          f'train.best_metric {best_metric!r}: move it aside to rank anew, or '
+                          f'set --config.train.best_metric={ranked_by}')
   if jax.process_index() == 0:
     checkpoints.save_config(config, workdir)
   ensure_dataset(config)
@@ -501,7 +517,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   async_save = config.train.async_checkpointing
   periodic = checkpoints.manager(workdir / checkpoints.PERIODIC_DIR,
                                  max_to_keep=config.train.max_to_keep, async_save=async_save)
-  best = checkpoints.manager(workdir / checkpoints.BEST_DIR, max_to_keep=1, best_metric='cmse',
+  best = checkpoints.manager(best_dir, max_to_keep=1, best_metric=best_metric,
                              async_save=async_save)
   writer = MetricsWriter(workdir)
 
@@ -543,14 +559,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     return metrics
 
   def keep(metrics: dict[str, float]) -> None:
-    """Logs validation metrics and keeps the weights if their C_MSE is the best so far."""
+    """Logs validation metrics and keeps the weights if their ``train.best_metric`` is the
+    lowest so far (steps that did not compute it are only logged)."""
     writer.write(step, {**progress(), **metrics})
     if jax.process_index() == 0:
       tqdm.write(f'epoch {epoch + 1}, step {step}: ' + ', '.join(
           f'{k} {v:.4g}' for k, v in metrics.items()))
-    if step not in best.all_steps():
+    if best_metric in metrics and step not in best.all_steps():
       checkpoints.save(best, step, 'variables', model_variables(state),
-                       {'epoch': epoch, 'metrics': metrics}, metrics={'cmse': metrics['cmse']})
+                       {'epoch': epoch, 'metrics': metrics, 'ranked_by': best_metric},
+                       metrics={best_metric: metrics[best_metric]})
 
   epoch_steps = steps_per_epoch(config)
   try:

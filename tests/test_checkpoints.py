@@ -34,6 +34,22 @@ def test_export_keeps_the_model_and_drops_training_state(tmp_path, capsys):
   assert 'already exists' in capsys.readouterr().err
 
 
+def test_export_keeps_the_ranking_of_a_score_ranked_best(tmp_path):
+  source = make_workdir(tmp_path / 'run', with_bbox=False)
+  _, variables, _ = checkpoints.load_for_inference(source)
+  shutil.rmtree(source / checkpoints.BEST_DIR)
+  meta = {'epoch': 1, 'metrics': {'cmse': 9.0, 'score_cmse': 3.0}, 'ranked_by': 'score_cmse'}
+  with checkpoints.manager(source / checkpoints.BEST_DIR, max_to_keep=1,
+                           best_metric='score_cmse', async_save=False) as mngr:
+    checkpoints.save(mngr, 7, 'variables', variables, meta, metrics={'score_cmse': 3.0})
+  dest = tmp_path / 'model'
+  checkpoints.export_for_inference(source, dest)
+  assert checkpoints.latest_meta(dest / checkpoints.BEST_DIR) == (7, meta)
+  with checkpoints.manager(dest / checkpoints.BEST_DIR, max_to_keep=1,
+                           best_metric='score_cmse', async_save=False) as mngr:
+    assert mngr.best_step() == 7
+
+
 def test_loading_a_read_only_checkpoint_logs_no_orbax_warnings(tmp_path, caplog, capfd):
   source = make_workdir(tmp_path / 'run')
   shared = tmp_path / 'shared' / 'model'

@@ -138,6 +138,7 @@ def test_scoring_during_training_equals_evaluate_on_the_same_weights(data_dir, t
   config.train.score_every = 5
   config.train.score_windows = 8
   config.train.num_train_steps = 10
+  config.train.best_metric = 'score_cmse'
   train.train_and_evaluate(config, tmp_path / 'run')
   lines = [json.loads(l) for l in (tmp_path / 'run' / 'metrics.jsonl').read_text().splitlines()]
   assert all(l['windows_seen'] == l['step'] * 4 and l['train_hours'] > 0 for l in lines)
@@ -155,6 +156,36 @@ def test_scoring_during_training_equals_evaluate_on_the_same_weights(data_dir, t
   result = json.loads(prefix.with_suffix('.json').read_text())['metrics']
   np.testing.assert_allclose([scored[-1]['score_cmse'], scored[-1]['score_cfmse']],
                              [result['cmse'], result['cfmse']], rtol=1e-5)
+  # best/ follows the score: the scored step with the lowest best-of-20 C_MSE, not the
+  # validations that only computed the deterministic figure.
+  best = checkpoints.manager(tmp_path / 'run' / checkpoints.BEST_DIR, max_to_keep=1,
+                             best_metric='score_cmse')
+  assert best.all_steps() == [min(scored, key=lambda l: l['score_cmse'])['step']]
+
+
+def test_best_folder_ranked_by_another_metric_is_an_error(data_dir, tmp_path):
+  # A best/ folder as runs wrote it before train.best_metric existed: ranked by 'cmse'.
+  with checkpoints.manager(tmp_path / 'run' / checkpoints.BEST_DIR, max_to_keep=1,
+                           best_metric='cmse', async_save=False) as best:
+    checkpoints.save(best, 5, 'variables', {'w': np.zeros(2, np.float32)},
+                     {'epoch': 0, 'metrics': {'cmse': 1.0}}, metrics={'cmse': 1.0})
+  config = small_config(data_dir)
+  config.train.score_every = 5
+  config.train.num_train_steps = 10
+  config.train.best_metric = 'score_cmse'
+  with pytest.raises(train.TrainingError, match=r"ranked by 'cmse', not by .*'score_cmse'"):
+    train.train_and_evaluate(config, tmp_path / 'run')
+
+
+@pytest.mark.parametrize('metric, score_every, message', [
+    ('val_loss', 5, r"train.best_metric: 'val_loss' is not one of \('cmse', 'score_cmse'\)"),
+    ('score_cmse', 0, r"'score_cmse' needs train.score_every > 0")])
+def test_best_metric_errors(data_dir, tmp_path, metric, score_every, message):
+  config = small_config(data_dir)
+  config.train.best_metric = metric
+  config.train.score_every = score_every
+  with pytest.raises(train.TrainingError, match=message):
+    train.train_and_evaluate(config, tmp_path / 'run')
 
 
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
