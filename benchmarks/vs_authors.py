@@ -531,7 +531,7 @@ def markdown(result: dict[str, Any]) -> str:
 def compare(args: argparse.Namespace, env: dict[str, str], argv: list[str]) -> dict[str, Any]:
   scale_name, scale, canvas = resolve_canvas(args.canvas)
   load_start = list(os.getloadavg())
-  busy = busy_machine(load_start[0], os.cpu_count() or 1)
+  busy = busy_machine(busy_cores(), os.cpu_count() or 1)
   if busy:
     print(f'warning: {busy}', file=sys.stderr, flush=True)
   rounds = []
@@ -572,11 +572,32 @@ def compare(args: argparse.Namespace, env: dict[str, str], argv: list[str]) -> d
   return {'meta': meta, 'summary': summarize(rounds, args.cases), 'rounds': rounds}
 
 
-def busy_machine(load: float, nproc: int) -> str | None:
-  """A warning when the 1-minute load average says other work is running, else None."""
-  if load < BUSY_LOAD_FRACTION * nproc:
+def busy_cores(interval_s: float = 1.0, stat_path: str = '/proc/stat') -> float:
+  """How many cores other work kept busy over the last ``interval_s`` (from /proc/stat).
+
+  Not the load average: its 1-minute figure lags, so a job stopped seconds before the run
+  still reads as load. Where /proc/stat is missing (not Linux), the load average it is.
+  """
+  def totals() -> tuple[int, int]:
+    with open(stat_path) as f:
+      fields = [int(x) for x in f.readline().split()[1:]]
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    return sum(fields), idle
+  try:
+    total0, idle0 = totals()
+    time.sleep(interval_s)
+    total1, idle1 = totals()
+  except (OSError, ValueError, IndexError):
+    return os.getloadavg()[0]
+  elapsed = max(total1 - total0, 1)
+  return (1 - (idle1 - idle0) / elapsed) * (os.cpu_count() or 1)
+
+
+def busy_machine(cores_busy: float, nproc: int) -> str | None:
+  """A warning when other work keeps at least half the cores busy, else None."""
+  if cores_busy < BUSY_LOAD_FRACTION * nproc:
     return None
-  return (f'load average {load:.2f} on {nproc} cores before the run: with every core busy, '
+  return (f'{cores_busy:.2f} of {nproc} cores busy just before the run: with every core busy, '
           "torch's OpenMP threads wait for descheduled threads at each parallel region (their "
           'training step at 96x64 measured tens of times slower with 2 threads than with 1 under '
           'such load), so the ratios say more about the load than the code; run it idle')

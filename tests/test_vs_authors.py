@@ -89,10 +89,22 @@ def test_markdown_reports_the_ratios_and_a_busy_machine():
           'load_average_end': [2.0], 'busy_warning': vs_authors.busy_machine(2.0, 2)}
   text = vs_authors.markdown({'meta': meta, 'rounds': rounds,
                               'summary': vs_authors.summarize(rounds, ('train', 'ttst'))})
-  assert '96x64' in text and '**Warning: load average 2.00 on 2 cores' in text
+  assert '96x64' in text and '**Warning: 2.00 of 2 cores busy' in text
   assert '| train step, batch 2 | samples/s | 2 | 1 | 2x |' in text
   assert '| TTST K=20, batch 1 | trajectories/s | 1 | 0.3333 | 3x |' in text
   assert vs_authors.busy_machine(0.3, 2) is None
+
+
+def test_busy_cores_reads_the_interval_not_the_load_average(tmp_path, monkeypatch):
+  stat = tmp_path / 'stat'
+  # user nice system idle iowait ...: 400 jiffies pass, 100 of them idle or iowait.
+  stat.write_text('cpu  1000 0 500 8000 0 0 0 0 0 0\ncpu0 1 2 3 4\n')
+  monkeypatch.setattr(vs_authors.time, 'sleep', lambda _: stat.write_text(
+      'cpu  1200 0 600 8080 20 0 0 0 0 0\ncpu0 1 2 3 4\n'))
+  monkeypatch.setattr(vs_authors.os, 'cpu_count', lambda: 2)
+  assert vs_authors.busy_cores(1.0, str(stat)) == pytest.approx(0.75 * 2)
+  monkeypatch.setattr(vs_authors.os, 'getloadavg', lambda: (3.5, 0, 0))
+  assert vs_authors.busy_cores(1.0, str(tmp_path / 'missing')) == 3.5
 
 
 def test_stand_in_modules_import_and_refuse_to_run():
