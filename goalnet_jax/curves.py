@@ -65,14 +65,17 @@ def plot(runs: dict[str, dict[str, list[tuple[float, float]]]], output: pathlib.
   scored = any(curves['score_cmse'] for curves in runs.values())
   fig, axes = plt.subplots(1, 3 if scored else 2, figsize=(16 if scored else 11, 4))
   loss_ax, cmse_ax = axes[:2]
-  for label, curves in runs.items():
-    loss_ax.plot(*zip(*curves['train_loss']), label=label)
+  # One colour per run in every panel, also where only some runs have a curve.
+  palette = plt.rcParams['axes.prop_cycle'].by_key()['color']
+  for index, (label, curves) in enumerate(runs.items()):
+    color = palette[index % len(palette)]
+    loss_ax.plot(*zip(*curves['train_loss']), color=color, label=label)
     if curves['cmse']:
-      cmse_ax.plot(*zip(*curves['cmse']), marker='o', label=label)
+      cmse_ax.plot(*zip(*curves['cmse']), color=color, marker='o', label=label)
     if scored and curves['score_cmse']:
-      line, = axes[2].plot(*zip(*curves['score_cmse']), marker='o', label=label)
+      axes[2].plot(*zip(*curves['score_cmse']), color=color, marker='o', label=label)
       if curves['score_cv_cmse']:  # constant velocity on the run's own scoring windows
-        axes[2].axhline(curves['score_cv_cmse'][-1][1], color=line.get_color(), linestyle='--',
+        axes[2].axhline(curves['score_cv_cmse'][-1][1], color=color, linestyle='--',
                         alpha=0.6, label=f'constant velocity ({label} windows)')
   # Log scales: recipes differ by orders of magnitude early on (e.g. the final-bias init).
   loss_ax.set(xlabel='training windows seen', ylabel='training loss (BCE x scale)',
@@ -89,7 +92,7 @@ def plot(runs: dict[str, dict[str, list[tuple[float, float]]]], output: pathlib.
       ax.axhline(target_cmse, color='black', linestyle=':', label='target')
   for ax in axes:
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize='small')
   fig.tight_layout()
   output.parent.mkdir(parents=True, exist_ok=True)
   fig.savefig(output, dpi=110)
