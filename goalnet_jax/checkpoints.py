@@ -4,7 +4,7 @@ A training workdir holds::
 
   workdir/config.json      the ml_collections config of the run, as JSON
   workdir/checkpoints/     periodic full training states (Orbax; resuming continues exactly)
-  workdir/best/            model variables of the best epoch by validation C_MSE (Orbax)
+  workdir/best/            model variables of the best validation by train.best_metric (Orbax)
   workdir/bbox/            bbox-module variables, best by validation SmoothL1 (Orbax)
   workdir/metrics.jsonl    one JSON object per log step / validation
   workdir/tensorboard/     TensorBoard events (only when tensorboardX is installed)
