@@ -582,7 +582,7 @@ def busy_cores(interval_s: float = 1.0, stat_path: str = '/proc/stat') -> float:
     with open(stat_path) as f:
       fields = [int(x) for x in f.readline().split()[1:]]
     idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
-    return sum(fields), idle
+    return sum(fields[:8]), idle  # guest time (fields 9-10) is already counted in user/nice
   try:
     total0, idle0 = totals()
     time.sleep(interval_s)
