@@ -10,7 +10,7 @@ Modules:
     gets the 6 scene channels, 1% more FLOPs in the first convolution).
   ``full``: ConvNeXt-T trunk (frozen, no gradient) + upsampling head + trajectory module, the
     real training step with ``scene='features'`` on uint8 scene canvases.
-  ``cached``: ``full`` from cached trunk output (``data_prep.trunk_cache``): head + trajectory
+  ``cached``: ``full`` from cached trunk output (``goalnet_jax.trunk_cache``): head + trajectory
     module, the same loss and optimizer.
 """
 
@@ -28,9 +28,8 @@ import optax
 
 from benchmarks import timing
 from configs import base
-from data_prep import trunk_cache
 from goalnet_jax import checkpoints, geometry, heatmaps, losses, metrics, models, parallel, predict
-from goalnet_jax import sampling, train
+from goalnet_jax import sampling, train, trunk_cache
 
 # Canvases 288x480, 96x128, 64x64 (the demo's), 64x96.
 SCALES = {'paper': 0.25, 'reduced': 1 / 16, 'demo': 1 / 32, 'tiny': 0.05}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from data_prep import trunk_cache
+from goalnet_jax import trunk_cache
 
 
 def cache_summary(results: dict[str, Any]) -> list[dict[str, Any]]:

@@ -17,7 +17,7 @@ So importing ``goalnet_jax`` sets Eigen convolutions (the large-canvas default),
 points that know their canvas before their first computation call ``apply(canvas)``: training
 (from its config), loading a model for inference (``checkpoints.load_for_inference``, used by
 ``evaluate``, ``predict`` and ``visualize``), the exported predictor, ``benchmarks.run`` and
-``data_prep.trunk_cache``. A convolution flag in the ``XLA_FLAGS`` the process started with is
+``goalnet_jax.trunk_cache``. A convolution flag in the ``XLA_FLAGS`` the process started with is
 the user's choice and is never changed. On GPU and TPU these flags do nothing.
 
 This module imports nothing but ``os``: it must not start a backend.

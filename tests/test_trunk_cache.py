@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from data_prep import build as build_lib
-from data_prep import trunk_cache
-from goalnet_jax import geometry, heatmaps, input_pipeline, models
+from goalnet_jax import geometry, heatmaps, input_pipeline, models, trunk_cache
 
 from helpers import random_variables
 

@@ -14,7 +14,7 @@ A cache folder holds::
 
 At 480x288 an entry is 9 x 15 x 768 float16 = 207 KiB.
 
-``python -m data_prep.trunk_cache --data-dir D --name jaad --split train --trunk-weights W
+``python -m goalnet_jax.trunk_cache --data-dir D --name jaad --split train --trunk-weights W
 --out CACHE`` builds one; ``apply_cached`` is the ``GoalNet`` forward pass from cached features.
 """
 
@@ -225,7 +225,7 @@ class TrunkCache:
 
 
 def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog='python -m data_prep.trunk_cache',
+  parser = argparse.ArgumentParser(prog='python -m goalnet_jax.trunk_cache',
                                    description=__doc__.split('\n\n')[0])
   parser.add_argument('--data-dir', required=True, help='TFDS data_dir of the records')
   parser.add_argument('--name', required=True, help='dataset: jaad, pie or synthetic')
