@@ -12,7 +12,10 @@ import sys
 
 import pytest
 
-from benchmarks import device_run, timing
+from benchmarks import timing
+from benchmarks.device_run import cli, plan, speed
+from benchmarks.device_run import results as run_results
+from benchmarks.device_run import training as run_training
 from tests.conftest import REPO_ROOT, require_shared
 
 SECTIONS = ('environment', 'speed', 'data', 'training', 'test', 'epoch')
@@ -48,7 +51,7 @@ def test_every_section_ran(quick_run):
   assert all(s['status'] == 'ok' for s in sections.values()), sections
   env = sections['environment']
   assert env['jax'] and env['flax'] and env['optax'] and env['device_kind']
-  assert device_run.QUICK_XLA_FLAG in env['xla_flags']
+  assert plan.QUICK_XLA_FLAG in env['xla_flags']
   for section in sections.values():
     _finite_positive(section, 'process_peak_rss_bytes')
   for heading in ('## Environment', '## Speed', '## Training segment', '## Test split',
@@ -79,7 +82,7 @@ def test_training_workdir(quick_run):
       (r['step'], r['cmse']) for r in training['validations']]
   for row in validations:  # every chunk ends with validation and the benchmark score
     _finite_positive(row, 'val_loss', 'cmse', 'score_cmse', 'cv_cmse')
-  assert device_run.latest_step(workdir) == training['end_step']
+  assert run_training.latest_step(workdir) == training['end_step']
   assert any((workdir / 'best').iterdir())
 
 
@@ -114,14 +117,14 @@ def test_resume_continues_a_workdir(quick_run, tmp_path):
     (['--sections', 'speed,train'], "--sections: unknown ['train']"),
 ])
 def test_bad_option_is_a_one_line_error(argv, message, tmp_path, capsys):
-  assert device_run.main(['--out', str(tmp_path)] + argv) == 2
+  assert cli.main(['--out', str(tmp_path)] + argv) == 2
   err = capsys.readouterr().err
   assert message in err and err.count('\n') == 1, err
 
 
 def test_resuming_a_quick_workdir_at_full_size_is_refused(quick_run, capsys):
   out, _, _, archive = quick_run
-  assert device_run.main(['--out', str(out / 'full'), '--jaad-root', str(archive),
+  assert cli.main(['--out', str(out / 'full'), '--jaad-root', str(archive),
                           '--resume', str(out / 'train'), '--sections', 'training']) == 2
   err = capsys.readouterr().err
   assert 'was trained with another model' in err or 'data.scale' in err, err
@@ -130,14 +133,14 @@ def test_resuming_a_quick_workdir_at_full_size_is_refused(quick_run, capsys):
 
 def test_chunk_planning():
   # 500 steps at 25 steps/s plus 10 s of validation per period: 30 s a period.
-  assert device_run.periods_that_fit(100, 500, 25.0, 10.0, 1) == 3
+  assert run_training.periods_that_fit(100, 500, 25.0, 10.0, 1) == 3
   # A chunk of 4 periods shares its recurring cost between them.
-  assert device_run.periods_that_fit(100, 500, 25.0, 40.0, 4) == 3
-  assert device_run.periods_that_fit(-5, 500, 25.0, 10.0, 1) == 0
+  assert run_training.periods_that_fit(100, 500, 25.0, 40.0, 4) == 3
+  assert run_training.periods_that_fit(-5, 500, 25.0, 10.0, 1) == 0
   rows = [{'step': 20, 'train_hours': 0.01, 'train_loss': 1.0},
           {'step': 20, 'train_hours': 0.01, 'cmse': 5.0},
           {'step': 40, 'train_hours': 0.01 + 4 / 3600, 'train_loss': 1.0}]
-  (steps, seconds), = device_run.steady_intervals(rows)
+  (steps, seconds), = run_training.steady_intervals(rows)
   assert steps == 20 and math.isclose(seconds, 4)
 
 
@@ -148,13 +151,13 @@ def test_a_failing_speed_case_is_recorded_and_the_next_runs(tmp_path, monkeypatc
   measured = {'median_s': 0.5, 's_per_trajectory': 0.5, 'trajectories_per_s': 2.0,
               'compile_s': 1.0, 'memory_bytes': 2 ** 20, 'gflops_per_s': 1.0,
               'canvas': [288, 480], 'num_samples': 20}
-  monkeypatch.setattr(device_run.cases, 'train_case', out_of_memory)
-  monkeypatch.setattr(device_run.cases, 'inference_case', lambda *a, **k: dict(measured))
-  plan = dataclasses.replace(device_run.QUICK, speed_cases=(
-      device_run.SpeedCase('train', 'full', 32, 'float32'),
-      device_run.SpeedCase('predict', 'trajectory', 64, 'float32')))
-  run = device_run.Run(tmp_path, {'command': 'test', 'date_utc': 'now'})
-  section = run.section('speed', lambda s: device_run.speed(s, plan, 60.0, run))
+  monkeypatch.setattr(speed.cases, 'train_case', out_of_memory)
+  monkeypatch.setattr(speed.cases, 'inference_case', lambda *a, **k: dict(measured))
+  quick = dataclasses.replace(plan.QUICK, speed_cases=(
+      plan.SpeedCase('train', 'full', 32, 'float32'),
+      plan.SpeedCase('predict', 'trajectory', 64, 'float32')))
+  run = run_results.Run(tmp_path, {'command': 'test', 'date_utc': 'now'})
+  section = run.section('speed', lambda s: speed.speed(s, quick, 60.0, run))
   assert section['status'] == 'ok'
   failed, predicted = section['cases']
   assert failed['error'] == 'RuntimeError: RESOURCE_EXHAUSTED: Out of memory allocating 68 GiB'
@@ -165,7 +168,7 @@ def test_a_failing_speed_case_is_recorded_and_the_next_runs(tmp_path, monkeypatc
 
 
 def test_a_failing_section_is_recorded(tmp_path):
-  run = device_run.Run(tmp_path, {'command': 'test', 'date_utc': 'now'})
+  run = run_results.Run(tmp_path, {'command': 'test', 'date_utc': 'now'})
 
   def broken(section):
     section['partial'] = 1
