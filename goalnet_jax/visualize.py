@@ -151,7 +151,32 @@ def draw(obs_boxes: np.ndarray, pred_centers: np.ndarray, pred_boxes: np.ndarray
     image = scene_bgr.copy()
   if goal_heatmap is not None:
     image = overlay_heatmap(image, goal_heatmap)
-  thick = max(2, round(image.shape[0] / 360))
+  draw_tracks(image, obs_boxes, pred_centers, pred_boxes, gt_boxes, goals=goals)
+  if legend:
+    draw_legend(image, legend_entries(len(pred_centers), truth=gt_boxes is not None,
+                                      goals=goals is not None,
+                                      heatmap=goal_heatmap is not None))
+  return image
+
+
+def line_thickness(image: np.ndarray) -> int:
+  """Track line width for an image of this height."""
+  return max(2, round(image.shape[0] / 360))
+
+
+def draw_observed(image: np.ndarray, obs_boxes: np.ndarray) -> None:
+  """The observed centres and the last observed box of one track, in place."""
+  thick = line_thickness(image)
+  _polyline(image, _centers(obs_boxes), OBSERVED, thick)
+  _box(image, obs_boxes[-1], OBSERVED, thick)
+
+
+def draw_tracks(image: np.ndarray, obs_boxes: np.ndarray, pred_centers: np.ndarray,
+                pred_boxes: np.ndarray, gt_boxes: np.ndarray | None = None, *,
+                goals: np.ndarray | None = None) -> None:
+  """One track's observed boxes, predictions (K centre tracks, the final box of the best),
+  ground truth and goals drawn on ``image`` in place (arguments as ``draw``)."""
+  thick = line_thickness(image)
   for track in pred_centers:
     _polyline(image, track, PREDICTED, max(2, thick - 1))
   best = best_prediction(pred_centers, gt_boxes)
@@ -160,21 +185,24 @@ def draw(obs_boxes: np.ndarray, pred_centers: np.ndarray, pred_boxes: np.ndarray
     _polyline(image, np.concatenate([_centers(obs_boxes[-1:]), _centers(gt_boxes)]), TRUTH,
               thick)
     _box(image, gt_boxes[-1], TRUTH, thick)
-  _polyline(image, _centers(obs_boxes), OBSERVED, thick)
-  _box(image, obs_boxes[-1], OBSERVED, thick)
+  draw_observed(image, obs_boxes)
   for goal in [] if goals is None else goals:
     _dot(image, goal, GOAL, thick)
-  if legend:
-    entries = [('observed', OBSERVED)]
-    if gt_boxes is not None:
-      entries.append(('ground truth', TRUTH))
-    entries.append((f'{len(pred_centers)} predictions', PREDICTED))
-    if goals is not None:
-      entries.append(('goals', 'dot'))
-    if goal_heatmap is not None:
-      entries.append(('goal heatmap (step 45)', 'heatmap'))
-    draw_legend(image, entries)
-  return image
+
+
+def legend_entries(num_predictions: int, *, truth: bool = False, goals: bool = False,
+                   heatmap: bool = False) -> list[tuple[str, Any]]:
+  """The ``draw_legend`` entries of what ``draw_tracks`` drew."""
+  entries = [('observed', OBSERVED)]
+  if truth:
+    entries.append(('ground truth', TRUTH))
+  entries.append((f'{num_predictions} prediction{"s" if num_predictions != 1 else ""}',
+                  PREDICTED))
+  if goals:
+    entries.append(('goals', 'dot'))
+  if heatmap:
+    entries.append(('goal heatmap (step 45)', 'heatmap'))
+  return entries
 
 
 def write_png(path: str | pathlib.Path, image: np.ndarray) -> pathlib.Path:
