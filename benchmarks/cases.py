@@ -190,7 +190,8 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   obs_boxes = jnp.asarray(synthetic_boxes(batch)[:, :models.OBSERVED_STEPS])
   scene = None if model.scene == 'none' else jnp.asarray(synthetic_scene(batch, canvas))
   fn = functools.partial(predict.predict_fn, model, num_samples=num_samples, ttst=ttst,
-                         scale=scale, canvas=canvas, decode_chunk=DECODE_CHUNK)
+                         rel_threshold=config.data.ttst_threshold, scale=scale, canvas=canvas,
+                         decode_chunk=DECODE_CHUNK)
   keys = jax.random.split(jax.random.key(2), batch)
   args = (variables, bbox_variables, obs_boxes, scene, keys)
   measurement = timing.measure(jax.jit(fn), args, iters=iters)
@@ -208,6 +209,7 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   fields['trajectories_per_s'] = fields.pop('items_per_s')
   fields['num_samples'] = num_samples
   fields['goals'] = 'ttst' if ttst else 'top-k'
+  fields['rel_threshold'] = config.data.ttst_threshold
   fields['decode_chunk'] = DECODE_CHUNK
   fields['s_per_trajectory'] = measurement.median_s / batch
   return fields
@@ -237,7 +239,9 @@ def ops_cases(scale_name: str, batch: int, *, iters: int) -> list[dict[str, Any]
   centers = jnp.asarray(metrics.box_centers(synthetic_boxes(batch)) * scale)
   logits = peaked_goal_logits(batch, canvas)
   keys = jax.random.split(jax.random.key(1), batch)
-  samples = jax.vmap(lambda k, p: sampling.sample_pixels(k, p, sampling.NUM_PIXEL_SAMPLES))(
+  rel_threshold = base.get_config().data.ttst_threshold
+  samples = jax.vmap(lambda k, p: sampling.sample_pixels(k, p, sampling.NUM_PIXEL_SAMPLES,
+                                                         rel_threshold))(
       keys, jax.nn.sigmoid(logits))
   kmeans = jax.vmap(lambda key, points: sampling.kmeans(key, points, NUM_SAMPLES - 1))
   feature = jnp.ones((batch, canvas[0] // 2, canvas[1] // 2, 32), jnp.float32)
@@ -245,7 +249,9 @@ def ops_cases(scale_name: str, batch: int, *, iters: int) -> list[dict[str, Any]
       'render_inputs': (lambda c: train.render_inputs(c, *canvas, side), (centers,)),
       'soft_argmax': (heatmaps.soft_argmax,
                       (jnp.repeat(logits[..., None], models.FUTURE_STEPS, -1),)),
-      'ttst_goals': (lambda k, x: sampling.ttst_goals(k, x, NUM_SAMPLES), (keys, logits)),
+      'ttst_goals': (lambda k, x: sampling.ttst_goals(k, x, NUM_SAMPLES,
+                                                      rel_threshold=rel_threshold),
+                     (keys, logits)),
       'kmeans': (kmeans, (keys, samples)),
       'upsample_x2_32ch': (lambda x: models.resize_bilinear(x, 2), (feature,)),
   }

@@ -128,7 +128,8 @@ def build_case(args: argparse.Namespace) -> tuple[Any, tuple[Any, ...], bool]:
   scene = None if model.scene == 'none' else jax.numpy.asarray(
       cases.synthetic_scene(args.batch, canvas))
   fn = functools.partial(predict.predict_fn, model, num_samples=cases.NUM_SAMPLES, ttst=True,
-                         scale=config.data.scale, canvas=canvas,
+                         rel_threshold=config.data.ttst_threshold, scale=config.data.scale,
+                         canvas=canvas,
                          decode_chunk=cases.DECODE_CHUNK)
   keys = jax.random.split(jax.random.key(2), args.batch)
   return jax.jit(fn), (variables, None, obs_boxes, scene, keys), False

@@ -186,7 +186,6 @@ def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
   import flax
   import jax
   from benchmarks import cases
-  from goalnet_jax import sampling
   out: dict[str, Any] = {
       'jax': jax.__version__, 'flax': flax.__version__, 'python': platform.python_version(),
       'device_kind': jax.devices()[0].device_kind, 'xla_flags': os.environ.get('XLA_FLAGS', '')}
@@ -202,7 +201,7 @@ def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
     out['ttst'] = {key: entry[key] for key in ('times_s', 'median_s', 'cpu_s', 'compile_s',
                                                's_per_trajectory')}
     out['ttst']['cpu_s_per_trajectory'] = entry['cpu_s'] / spec['infer_batch']
-    out['ttst']['rel_threshold'] = sampling.REL_THRESHOLD
+    out['ttst']['rel_threshold'] = entry['rel_threshold']
   return out
 
 

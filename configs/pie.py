@@ -10,6 +10,7 @@ from configs import base
 def get_config() -> ml_collections.ConfigDict:
   config = base.get_config()
   config.data.name = 'pie'
+  config.data.ttst_threshold = 1e-4  # rel_threshold of the authors' config/pie.yaml
   config.bbox.num_epochs = 8000
   config.bbox.dropout_p0 = 0.08
   config.bbox.dropout_epochs = 900

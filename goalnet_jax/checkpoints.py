@@ -39,6 +39,9 @@ METRICS_FILE = 'metrics.jsonl'
 PERIODIC_DIR = 'checkpoints'
 BEST_DIR = 'best'
 BBOX_DIR = 'bbox'
+# TTST threshold of a config written before data.ttst_threshold existed: the authors' JAAD and
+# PIE setting (configs/base.py), which every dataset of this project used when that field came.
+LEGACY_TTST_THRESHOLD = 1e-4
 DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16, 'float16': jnp.float16}
 
 
@@ -69,10 +72,15 @@ def save_config(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) 
 
 
 def load_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
+  """The workdir's config; one saved before ``data.ttst_threshold`` existed gets
+  ``LEGACY_TTST_THRESHOLD``."""
   path = pathlib.Path(workdir) / CONFIG_FILE
   if not path.exists():
     raise CheckpointError(f'{path}: no such file (not a training workdir)')
-  return ml_collections.ConfigDict(json.loads(path.read_text()))
+  config = ml_collections.ConfigDict(json.loads(path.read_text()))
+  if 'data' in config and 'ttst_threshold' not in config.data:
+    config.data.ttst_threshold = LEGACY_TTST_THRESHOLD
+  return config
 
 
 def manager(directory: str | pathlib.Path, *, max_to_keep: int | None,

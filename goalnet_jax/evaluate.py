@@ -4,8 +4,8 @@ Command line::
 
   # A trained model on the TFDS records of its config (test split, best of 20, TTST):
   python -m goalnet_jax.evaluate --checkpoint workdir/jaad [--split test] [--num-samples 20] \\
-      [--no-ttst] [--nll-samples 2000] [--batch-size 8] [--max-windows N | --subset N] \\
-      [--output PREFIX]
+      [--no-ttst] [--ttst-threshold T] [--nll-samples 2000] [--batch-size 8] \\
+      [--max-windows N | --subset N] [--output PREFIX]
   # The constant-velocity baseline straight from the annotations (no checkpoint, no records):
   python -m goalnet_jax.evaluate --baseline cv --dataset jaad --data-root data/JAAD --split test
   # Predictions of any method, from a file:
@@ -450,6 +450,7 @@ def load_config_file(path: str) -> ml_collections.ConfigDict:
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+  from goalnet_jax import predict
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('--checkpoint', help='training workdir or checkpoint folder')
@@ -464,6 +465,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                       '(baseline or trajectory-only models)')
   parser.add_argument('--num-samples', type=int, default=20, help='K of best-of-K')
   parser.add_argument('--no-ttst', action='store_true', help='goals without TTST')
+  parser.add_argument('--ttst-threshold', type=float, help=predict.TTST_THRESHOLD_HELP)
   parser.add_argument('--nll-samples', type=int, default=2000,
                       help='futures per window for the KDE-NLL (0: skip)')
   parser.add_argument('--decode-chunk', type=int, default=20,
@@ -528,13 +530,15 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     raise EvaluationError('--nll-samples must be 0 (skip) or at least 5 (a 4-D KDE)')
   if args.subset is not None and args.max_windows is not None:
     raise EvaluationError('pass at most one of --subset and --max-windows')
+  predict.check_ttst_threshold(args.ttst_threshold, EvaluationError)
   config = load_config_file(args.config) if args.config else None
   if args.predictions is not None:
     return score_predictions(args, config)
   predictor = None
   if args.checkpoint:
     predictor = predict.Predictor(args.checkpoint, num_samples=args.num_samples,
-                                  ttst=not args.no_ttst, seed=args.seed)
+                                  ttst=not args.no_ttst, seed=args.seed,
+                                  ttst_threshold=args.ttst_threshold)
     config = config or predictor.config
   name = args.dataset or (config.data.name if config else None)
   if name is None:
@@ -557,8 +561,8 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
       nll_samples = 0
     prefix = args.output or str(pathlib.Path(args.checkpoint) / f'eval_{args.split}')
     settings.update(checkpoint=str(args.checkpoint), num_samples=num_samples,
-                    ttst=predictor.ttst, nll_samples=nll_samples, seed=args.seed,
-                    scale=predictor.scale)
+                    ttst=predictor.ttst, ttst_threshold=predictor.rel_threshold,
+                    nll_samples=nll_samples, seed=args.seed, scale=predictor.scale)
 
   data_dir = args.data_dir or (config.data.get('data_dir') if config else None)
   if args.data_root or (name == 'synthetic' and not args.data_dir):

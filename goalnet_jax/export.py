@@ -3,7 +3,8 @@
 Command line::
 
   python -m goalnet_jax.export --checkpoint WORKDIR --out goalnet.jaxexport \\
-      [--num-samples 20] [--no-ttst] [--decode-chunk C] [--platforms cpu cuda tpu]
+      [--num-samples 20] [--no-ttst] [--ttst-threshold T] [--decode-chunk C] \\
+      [--platforms cpu cuda tpu]
 
 The whole jitted ``predict.predict_fn`` (distance maps, encoder, goal decoder, TTST or top-k
 sampling, the K trajectory decodes, the bbox module) is serialised with ``jax.export``, the
@@ -37,14 +38,16 @@ class ExportError(Exception):
 
 
 def export_predictor(checkpoint: str, *, num_samples: int = 20, ttst: bool = True,
-                     decode_chunk: int | None = None, platforms: Sequence[str] = ('cpu',)
-                     ) -> tuple[dict[str, Any], bytes]:
+                     ttst_threshold: float | None = None, decode_chunk: int | None = None,
+                     platforms: Sequence[str] = ('cpu',)) -> tuple[dict[str, Any], bytes]:
   """The metadata and serialised prediction function of a checkpoint.
 
   Args:
     checkpoint: a training workdir or checkpoint folder (``checkpoints.load_for_inference``).
-    num_samples: K futures per track.
+    num_samples: K futures per track (K = 1 with TTST: the deterministic soft-argmax future).
     ttst: goals by the test-time sampling trick (else top-k sampling without replacement).
+    ttst_threshold: TTST's threshold (None: the checkpoint's dataset setting); recorded in the
+      metadata as ``ttst_threshold``.
     decode_chunk: goals per trajectory-decoder call (divides K; None: all K at once).
     platforms: ``jax.export`` platforms to lower for.
 
@@ -54,8 +57,10 @@ def export_predictor(checkpoint: str, *, num_samples: int = 20, ttst: bool = Tru
   Raises:
     ExportError: a scene model, or bad settings. checkpoints.CheckpointError: no checkpoint.
   """
-  if num_samples < 2:
-    raise ExportError(f'--num-samples must be >= 2, got {num_samples}')
+  if num_samples < 1 or (num_samples == 1 and not ttst):
+    raise ExportError(f'--num-samples must be >= 2 without TTST, >= 1 with it, got '
+                      f'{num_samples}')
+  predict.check_ttst_threshold(ttst_threshold, ExportError)
   if decode_chunk is not None and (decode_chunk < 1 or num_samples % decode_chunk):
     raise ExportError(f'--decode-chunk {decode_chunk} must be a positive divisor of '
                       f'--num-samples {num_samples}')
@@ -63,7 +68,7 @@ def export_predictor(checkpoint: str, *, num_samples: int = 20, ttst: bool = Tru
   if unknown or not platforms:
     raise ExportError(f'--platforms: {unknown or "none"} not among {list(PLATFORMS)}')
   predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst,
-                                decode_chunk=decode_chunk)
+                                decode_chunk=decode_chunk, ttst_threshold=ttst_threshold)
   if predictor.uses_scene:
     raise ExportError(f'{checkpoint}: the model uses the scene (scene='
                       f'{predictor.model.scene!r}); only trajectory-only models are exported')
@@ -73,18 +78,21 @@ def export_predictor(checkpoint: str, *, num_samples: int = 20, ttst: bool = Tru
     # The weights become constants of the module; behind the barrier XLA compiles them as the
     # arguments they are under Predictor, not folded into the bbox module's matmuls, which
     # moved boxes by one float32 ulp (1.2e-4 px) from the checkpoint's.
-    variables, bbox_variables = jax.lax.optimization_barrier(
-        (predictor.variables, predictor.bbox_variables))
+    # The threshold too: a traced value under Predictor, it is one here as well.
+    variables, bbox_variables, rel_threshold = jax.lax.optimization_barrier(
+        (predictor.variables, predictor.bbox_variables, jnp.float32(predictor.rel_threshold)))
     return predict.predict_fn(predictor.model, variables, bbox_variables,
                               obs_boxes, None, sampling.seed_keys(seeds),
-                              num_samples=num_samples, ttst=ttst, scale=predictor.scale,
+                              num_samples=num_samples, ttst=ttst,
+                              rel_threshold=rel_threshold, scale=predictor.scale,
                               canvas=canvas, decode_chunk=decode_chunk)
 
   batch, = jax_export.symbolic_shape('N')
   lowered = jax_export.export(jax.jit(predict_seeded), platforms=tuple(platforms))(
       jax.ShapeDtypeStruct((batch, predict.OBSERVED_STEPS, 4), jnp.float32),
       jax.ShapeDtypeStruct((batch,), jnp.uint32))
-  metadata = {'num_samples': num_samples, 'ttst': ttst, 'scale': predictor.scale,
+  metadata = {'num_samples': num_samples, 'ttst': ttst,
+              'ttst_threshold': predictor.rel_threshold, 'scale': predictor.scale,
               'image_size': list(predictor.image_size), 'canvas': list(canvas),
               'bbox_module': predictor.bbox_variables is not None,
               'platforms': list(lowered.platforms), 'dataset': str(predictor.config.data.name),
@@ -99,6 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--out', required=True, help='file to write')
   parser.add_argument('--num-samples', type=int, default=20, help='K futures per track')
   parser.add_argument('--no-ttst', action='store_true', help='sample goals without TTST')
+  parser.add_argument('--ttst-threshold', type=float, help=predict.TTST_THRESHOLD_HELP)
   parser.add_argument('--decode-chunk', type=int,
                       help='goals per trajectory-decoder call (divides K; default all K)')
   parser.add_argument('--platforms', nargs='+', default=['cpu'], metavar='PLATFORM',
@@ -108,7 +117,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   try:
     metadata, serialized = export_predictor(
         args.checkpoint, num_samples=args.num_samples, ttst=not args.no_ttst,
-        decode_chunk=args.decode_chunk, platforms=args.platforms)
+        ttst_threshold=args.ttst_threshold, decode_chunk=args.decode_chunk,
+        platforms=args.platforms)
   except (ExportError, checkpoints.CheckpointError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2

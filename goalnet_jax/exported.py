@@ -23,6 +23,8 @@ followed by the bytes of ``jax.export.Exported.serialize()``. The metadata::
   format_version  1
   num_samples     K
   ttst            whether goals come from the test-time sampling trick (else top-k sampling)
+  ttst_threshold  TTST's threshold relative to the goal map's maximum (the dataset setting);
+                  files written before this field sampled at 0.002, and read as such
   scale           resize factor s of the checkpoint
   image_size      [height, width] of the frames the model was trained on
   canvas          [H, W] heatmap canvas (``geometry.padded_size(*image_size, scale)``); any
@@ -56,6 +58,8 @@ OUTPUTS = ('boxes', 'centers', 'goals')
 METADATA_FIELDS = {'format': str, 'format_version': int, 'num_samples': int, 'ttst': bool,
                    'scale': float, 'image_size': list, 'canvas': list, 'bbox_module': bool,
                    'platforms': list, 'dataset': str, 'jax_version': str}
+# name -> (type, value in files written before the field existed)
+OPTIONAL_METADATA_FIELDS = {'ttst_threshold': (float, 2e-3)}
 
 
 class ExportedFileError(Exception):
@@ -90,6 +94,11 @@ def _check_metadata(metadata: Any, path: pathlib.Path) -> dict[str, Any]:
                             f'version {FORMAT_VERSION}')
   for name, kind in METADATA_FIELDS.items():
     value = metadata.get(name)
+    if not _has_type(value, kind):
+      raise ExportedFileError(f'{path}: metadata {name}: expected {kind.__name__}, got '
+                              f'{json.dumps(value)}')
+  for name, (kind, legacy) in OPTIONAL_METADATA_FIELDS.items():
+    value = metadata.setdefault(name, legacy)
     if not _has_type(value, kind):
       raise ExportedFileError(f'{path}: metadata {name}: expected {kind.__name__}, got '
                               f'{json.dumps(value)}')
@@ -130,7 +139,8 @@ class ExportedPredictor:
   Attributes:
     metadata: the file's metadata (see the module docstring).
     exported: the ``jax.export.Exported``, to call inside one's own ``jax.jit``.
-    num_samples: K. ttst: goal sampling by TTST. scale: resize factor s.
+    num_samples: K. ttst: goal sampling by TTST. rel_threshold: TTST's threshold.
+    scale: resize factor s.
     image_size: (height, width) of the training frames. canvas: (H, W) heatmap canvas.
   """
 
@@ -140,6 +150,7 @@ class ExportedPredictor:
     self.exported = exported
     self.num_samples = int(metadata['num_samples'])
     self.ttst = bool(metadata['ttst'])
+    self.rel_threshold = float(metadata['ttst_threshold'])
     self.scale = float(metadata['scale'])
     self.image_size = tuple(int(v) for v in metadata['image_size'])
     self.canvas = tuple(int(v) for v in metadata['canvas'])

@@ -104,8 +104,9 @@ def goal_logits_fn(model: models.GoalNet, variables: Any, obs_boxes: jax.Array,
                                              'decode_chunk'))
 def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None,
                obs_boxes: jax.Array, scene: jax.Array | None, keys: jax.Array, *,
-               num_samples: int, ttst: bool, scale: float, canvas: tuple[int, int],
-               decode_chunk: int | None = None) -> dict[str, jax.Array]:
+               num_samples: int, ttst: bool, rel_threshold: float, scale: float,
+               canvas: tuple[int, int], decode_chunk: int | None = None
+               ) -> dict[str, jax.Array]:
   """K predicted futures per observed track.
 
   Args:
@@ -116,8 +117,10 @@ def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None
     scene: (N, H, W, 3) uint8 RGB padded canvas, or None when ``model.scene == 'none'``.
     keys: (N,) PRNG keys for goal sampling, one per track (a track's predictions do not
       depend on the other tracks of the batch).
-    num_samples: K.
+    num_samples: K (with TTST, K = 1 is the soft-argmax goal alone: one deterministic future).
     ttst: test-time sampling trick (else K goals without replacement).
+    rel_threshold: TTST's threshold, relative to the map's maximum (the dataset's
+      ``config.data.ttst_threshold``; traced, so changing it does not recompile).
     scale: resize factor s (original pixels -> heatmap pixels).
     canvas: (H, W) heatmap size, ``geometry.padded_size``.
     decode_chunk: goals per trajectory-decoder call; None = all K at once. Must divide K.
@@ -136,7 +139,8 @@ def predict_fn(model: models.GoalNet, variables: Any, bbox_variables: Any | None
   obs_centers = metrics.box_centers(obs_boxes)  # (N, 15, 2) original pixels
   features, goal_logits = _encode(model, variables, obs_boxes, scene, scale=scale, canvas=canvas)
   apply = functools.partial(model.apply, variables)
-  goals = sampling.goals(keys, goal_logits[..., -1], num_samples, ttst=ttst)  # (N, K, 2)
+  goals = sampling.goals(keys, goal_logits[..., -1], num_samples, ttst=ttst,
+                         rel_threshold=rel_threshold)  # (N, K, 2)
 
   def decode(chunk_goals: jax.Array) -> jax.Array:
     """(N, c, 2) goals -> (N, c, 45, 2) centres in heatmap pixels."""
@@ -198,10 +202,13 @@ class Predictor:
     model: the ``GoalNet`` module.
     scale: resize factor s of the checkpoint.
     image_size: (height, width) of the frames the model was trained on.
+    rel_threshold: TTST's threshold (``ttst_threshold``, else the dataset's setting in the
+      checkpoint's config, ``config.data.ttst_threshold``).
   """
 
   def __init__(self, checkpoint: str | pathlib.Path, *, num_samples: int = 20,
-               ttst: bool = True, seed: int = 0, decode_chunk: int | None = None):
+               ttst: bool = True, seed: int = 0, decode_chunk: int | None = None,
+               ttst_threshold: float | None = None):
     from goalnet_jax import checkpoints
     self.config, self.variables, self.bbox_variables = checkpoints.load_for_inference(
         checkpoint)
@@ -210,6 +217,8 @@ class Predictor:
     self.image_size = tuple(int(v) for v in self.config.data.image_size)
     self.num_samples = num_samples
     self.ttst = ttst
+    self.rel_threshold = float(self.config.data.ttst_threshold if ttst_threshold is None
+                               else ttst_threshold)
     self.decode_chunk = decode_chunk
     self._rng = jax.random.key(seed)
 
@@ -246,7 +255,8 @@ class Predictor:
                      None if not self.uses_scene else jnp.asarray(scenes), keys,
                      num_samples=num_samples or self.num_samples,
                      ttst=self.ttst if ttst is None else ttst,
-                     scale=self.scale, canvas=self.canvas(image_size),
+                     rel_threshold=self.rel_threshold, scale=self.scale,
+                     canvas=self.canvas(image_size),
                      decode_chunk=decode_chunk or self.decode_chunk)
     return jax.tree_util.tree_map(np.asarray, out)
 
@@ -277,7 +287,7 @@ class ExportedPredictor:
 
   Attributes:
     function: the ``exported.ExportedPredictor``.
-    scale, image_size, num_samples, ttst: as stored in the file.
+    scale, image_size, num_samples, ttst, rel_threshold: as stored in the file.
   """
 
   uses_scene = False
@@ -292,6 +302,7 @@ class ExportedPredictor:
     self.image_size = self.function.image_size
     self.num_samples = self.function.num_samples
     self.ttst = self.function.ttst
+    self.rel_threshold = self.function.rel_threshold
 
   def canvas(self, image_size: Sequence[int] | None = None) -> tuple[int, int]:
     """The exported canvas; frames of ``image_size`` must resize onto it."""
@@ -516,16 +527,32 @@ def load_predictor(args: argparse.Namespace) -> Predictor | ExportedPredictor:
       raise PredictInputError(f'--no-ttst: {args.exported} was exported with TTST')
     if args.decode_chunk is not None:
       raise PredictInputError(f'--decode-chunk: fixed at export for {args.exported}')
+    if args.ttst_threshold is not None and args.ttst_threshold != predictor.rel_threshold:
+      raise PredictInputError(f'--ttst-threshold {args.ttst_threshold:g}: {args.exported} '
+                              f'samples at {predictor.rel_threshold:g} (set at export)')
     return predictor
   num_samples = DEFAULT_NUM_SAMPLES if args.num_samples is None else args.num_samples
   if num_samples < 2:
     raise PredictInputError('--num-samples must be >= 2')
+  check_ttst_threshold(args.ttst_threshold, PredictInputError)
   if args.decode_chunk is not None and (args.decode_chunk < 1
                                         or num_samples % args.decode_chunk):
     raise PredictInputError(f'--decode-chunk {args.decode_chunk} must be a positive divisor '
                             f'of --num-samples {num_samples}')
   return Predictor(args.checkpoint, num_samples=num_samples, ttst=not args.no_ttst,
-                   seed=args.seed, decode_chunk=args.decode_chunk)
+                   seed=args.seed, decode_chunk=args.decode_chunk,
+                   ttst_threshold=args.ttst_threshold)
+
+
+TTST_THRESHOLD_HELP = ("TTST: never sample goal pixels below this times the map's maximum "
+                       "(default: the model's dataset setting, config.data.ttst_threshold; "
+                       'JAAD and PIE 1e-4)')
+
+
+def check_ttst_threshold(value: float | None, error: type[Exception]) -> None:
+  """``error`` unless ``value`` (a ``--ttst-threshold``) is None or in [0, 1)."""
+  if value is not None and not 0 <= value < 1:
+    raise error(f'--ttst-threshold must be in [0, 1), got {value:g}')
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -552,6 +579,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       help=f'K futures per track (default {DEFAULT_NUM_SAMPLES}; an exported '
                       'file has its own)')
   parser.add_argument('--no-ttst', action='store_true', help='sample goals without TTST')
+  parser.add_argument('--ttst-threshold', type=float, help=TTST_THRESHOLD_HELP)
   parser.add_argument('--batch-size', type=int, default=8)
   parser.add_argument('--seed', type=int, default=0,
                       help='track i gets seed track_seeds(SEED, N)[i] (see track_seeds)')

@@ -3,13 +3,16 @@
 Test-time sampling trick (TTST, from Y-net, used by GoalNet):
 
 1. sigmoid of the step-45 goal logits (temperature 1);
-2. pixels below ``rel_threshold`` (0.002) times the map's maximum are zeroed, and
+2. pixels below ``rel_threshold`` times the map's maximum are zeroed, and
    ``num_pixel_samples`` (10,000) pixel positions are drawn with replacement in proportion to
-   the remaining values;
+   the remaining values. ``rel_threshold`` is a dataset setting (``config.data.ttst_threshold``;
+   the authors' JAAD and PIE configs: 1e-4), so every function here takes it as an argument;
+   a zeroed pixel is never drawn (``sample_pixels``);
 3. k-means with ``num_goals - 1`` (19) clusters on those positions (Euclidean, random initial
    centres drawn from the samples, stop when the squared sum of the centre shifts is below
    ``tol`` = 1e-3 or after ``max_iter`` = 1000 iterations, like ``kmeans_pytorch``);
-4. goals = [spatial soft-argmax of the step-45 logits] + the cluster centres.
+4. goals = [spatial soft-argmax of the step-45 logits] + the cluster centres. With K = 1 the
+   goal is the soft-argmax alone: one deterministic future.
 
 Without TTST the goals are ``num_goals`` distinct pixels drawn from the sigmoid map without
 replacement (Gumbel top-k).
@@ -35,7 +38,6 @@ import jax.numpy as jnp
 from goalnet_jax import heatmaps
 
 NUM_PIXEL_SAMPLES = 10_000
-REL_THRESHOLD = 0.002
 KMEANS_TOL = 1e-3
 KMEANS_MAX_ITER = 1000
 # Named, not the process default (``jax_default_prng_impl``): an exported predictor and a
@@ -55,12 +57,50 @@ def _pixel_xy(flat_index: jax.Array, width: int) -> jax.Array:
   return jnp.stack([flat_index % width, flat_index // width], axis=-1).astype(jnp.float32)
 
 
+def _flat_cdf(mass: jax.Array, axis: int) -> jax.Array:
+  """Inclusive cumulative sums of non-negative ``mass`` along ``axis`` that stay flat across
+  zero-mass entries and never decrease.
+
+  A float32 ``cumsum`` is not exact: at a zero-mass entry it can still rise by an ulp (or step
+  back), and an inverse-CDF search would then land there. Holding the running maximum of the
+  sums at positive entries only makes the first entry whose sum exceeds any ``u >= 0`` always
+  one with positive mass: a zero entry repeats the value before it.
+  """
+  cdf = jnp.where(mass > 0, jnp.cumsum(mass, axis=axis), 0.0)
+  return jax.lax.cummax(cdf, axis=axis)
+
+
+def _first_above(cdf: jax.Array, u: jax.Array, lo: jax.Array, width: int) -> jax.Array:
+  """Per query, the first index i in ``[lo, lo + width)`` with ``cdf[i] > u`` (``lo + width``
+  if none): a binary search over a non-decreasing stretch of the flat ``cdf``.
+
+  Args:
+    cdf: (M,) flat values, non-decreasing within each searched stretch.
+    u: (S,) queries; lo: (S,) int32 stretch starts; width: the stretch length (static).
+  """
+  def halve(_, bounds):
+    lo, hi = bounds
+    mid = (lo + hi) // 2
+    above = cdf[jnp.minimum(mid, cdf.shape[0] - 1)] > u
+    searching = lo < hi
+    return (jnp.where(searching & ~above, mid + 1, lo),
+            jnp.where(searching & above, mid, hi))
+
+  steps = max(1, int(width).bit_length())
+  return jax.lax.fori_loop(0, steps, halve, (lo, lo + width))[0]
+
+
 def sample_pixels(key: jax.Array, probs: jax.Array, num_samples: int,
-                  rel_threshold: float = REL_THRESHOLD) -> jax.Array:
+                  rel_threshold: float) -> jax.Array:
   """Pixel positions drawn with replacement in proportion to one thresholded map.
 
-  Inverse-CDF sampling: O(num_samples * log(H * W)) instead of the Gumbel-max trick's
-  O(num_samples * H * W), which would not fit in memory at 288x480 for 10,000 samples.
+  Two-level inverse-CDF sampling: a row in proportion to the row sums, then a pixel of that row
+  in proportion to its values, with an independent uniform per level. Cost O(num_samples *
+  log(H * W)) instead of the Gumbel-max trick's O(num_samples * H * W), which would not fit in
+  memory at 288x480 for 10,000 samples; and each level's float32 sums run over a row or the H
+  row sums, not all H * W values, so the tiny masses the threshold keeps are resolved to
+  about 1e-7 of a row's sum. A pixel below the threshold is never returned (``_flat_cdf``; the
+  one remaining case, a uniform that rounds up to the total, takes the last positive entry).
 
   Args:
     key: PRNG key.
@@ -72,14 +112,21 @@ def sample_pixels(key: jax.Array, probs: jax.Array, num_samples: int,
     (num_samples, 2) float32 (x, y) heatmap pixels.
   """
   h, w = probs.shape
-  flat = probs.reshape(h * w).astype(jnp.float32)
-  flat = jnp.where(flat >= rel_threshold * flat.max(), flat, 0.0)
-  cdf = jnp.cumsum(flat)
-  u = jax.random.uniform(key, (num_samples,)) * cdf[-1]
-  index = jnp.searchsorted(cdf, u, side='right')
-  # u can round up to the total; never return a zero-mass pixel past the last positive one.
-  last_positive = h * w - 1 - jnp.argmax(flat[::-1] > 0)
-  return _pixel_xy(jnp.minimum(index, last_positive), w)
+  probs = probs.astype(jnp.float32)
+  mass = jnp.where(probs >= rel_threshold * probs.max(), probs, 0.0)
+  row_cdf = _flat_cdf(mass, axis=1)  # (H, W)
+  row_sum = row_cdf[:, -1]
+  cdf = _flat_cdf(row_sum, axis=0)  # (H,)
+  row_key, col_key = jax.random.split(key)
+  zeros = jnp.zeros((num_samples,), jnp.int32)
+  u = jax.random.uniform(row_key, (num_samples,)) * cdf[-1]
+  last_row = h - 1 - jnp.argmax(row_sum[::-1] > 0)
+  row = jnp.minimum(_first_above(cdf, u, zeros, h), last_row)
+  u = jax.random.uniform(col_key, (num_samples,)) * row_sum[row]
+  last_col = w - 1 - jnp.argmax(mass[:, ::-1] > 0, axis=1)  # (H,)
+  col = _first_above(row_cdf.reshape(h * w), u, row * w, w) - row * w
+  col = jnp.minimum(col, last_col[row])
+  return _pixel_xy(row * w + col, w)
 
 
 def kmeans(key: jax.Array, points: jax.Array, num_clusters: int, *,
@@ -118,21 +165,24 @@ def kmeans(key: jax.Array, points: jax.Array, num_clusters: int, *,
 
 
 @functools.partial(jax.jit, static_argnames=('num_goals', 'num_pixel_samples', 'max_iter'))
-def ttst_goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int = 20, *,
-               num_pixel_samples: int = NUM_PIXEL_SAMPLES,
-               rel_threshold: float = REL_THRESHOLD,
+def ttst_goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int, *,
+               rel_threshold: float, num_pixel_samples: int = NUM_PIXEL_SAMPLES,
                max_iter: int = KMEANS_MAX_ITER, tol: float = KMEANS_TOL) -> jax.Array:
   """Goals by the test-time sampling trick.
 
   Args:
     keys: (N,) PRNG keys, one per map: a sample's goals do not depend on the rest of the batch.
     goal_logits: (N, H, W) logits of the last future step (45).
-    num_goals: K; goal 0 is the soft-argmax, goals 1..K-1 are k-means centres.
+    num_goals: K; goal 0 is the soft-argmax, goals 1..K-1 are k-means centres (K = 1: the
+      soft-argmax alone, no sampling).
+    rel_threshold: the dataset's threshold relative to each map's maximum (see module doc).
 
   Returns:
     (N, K, 2) float32 (x, y) heatmap pixels.
   """
-  first = heatmaps.soft_argmax(goal_logits[..., None])  # (N, 1, 2)
+  first = heatmaps.soft_argmax(goal_logits[..., None]).astype(jnp.float32)  # (N, 1, 2)
+  if num_goals == 1:
+    return first
 
   def centres(key, logits):
     sample_key, init_key = jax.random.split(key)
@@ -140,8 +190,7 @@ def ttst_goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int = 20, *,
                             rel_threshold)
     return kmeans(init_key, samples, num_goals - 1, max_iter=max_iter, tol=tol)
 
-  return jnp.concatenate([first.astype(jnp.float32), jax.vmap(centres)(keys, goal_logits)],
-                         axis=1)
+  return jnp.concatenate([first, jax.vmap(centres)(keys, goal_logits)], axis=1)
 
 
 @functools.partial(jax.jit, static_argnames=('num_goals',))
@@ -169,9 +218,10 @@ def sample_goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int = 20) -
   return jax.vmap(draw)(keys, goal_logits)
 
 
-def goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int, *, ttst: bool = True
-          ) -> jax.Array:
-  """(N, K, 2) goals from (N, H, W) step-45 logits and (N,) keys, with or without TTST."""
+def goals(keys: jax.Array, goal_logits: jax.Array, num_goals: int, *, ttst: bool,
+          rel_threshold: float) -> jax.Array:
+  """(N, K, 2) goals from (N, H, W) step-45 logits and (N,) keys, with TTST (at the dataset's
+  ``rel_threshold``) or without (then the threshold is unused)."""
   if ttst:
-    return ttst_goals(keys, goal_logits, num_goals)
+    return ttst_goals(keys, goal_logits, num_goals, rel_threshold=rel_threshold)
   return sample_goals(keys, goal_logits, num_goals)

@@ -459,6 +459,7 @@ def score(state: TrainState, model, config: ml_collections.ConfigDict, batches: 
     keys = evaluate_lib.window_keys(0, salt, batch['index'])
     return predict.predict_fn(model, variables, None, jnp.asarray(batch['boxes'][:, :NUM_OBSERVED]),
                               scene, keys, num_samples=num_samples, ttst=ttst,
+                              rel_threshold=config.data.ttst_threshold,
                               scale=config.data.scale, canvas=canvas)['boxes']
 
   result = evaluate_lib.evaluate_batches(batches, predict_batch,

@@ -62,6 +62,8 @@ def test_loads_without_flax_and_predicts_like_the_checkpoint(workdir, exported_f
   metadata = json.loads(exported_file.read_bytes().partition(b'\n')[0])
   assert metadata['format'] == exported.FORMAT and metadata['num_samples'] == K
   assert metadata['ttst'] is True and metadata['bbox_module'] is True
+  # The workdir's config predates data.ttst_threshold: the authors' JAAD setting.
+  assert metadata['ttst_threshold'] == 1e-4
   assert metadata['platforms'] == ['cpu'] and metadata['canvas'] == list(helpers.TINY_CANVAS)
   boxes = walking_tracks(3)
   seeds = np.array([0, 7, 2**32 - 1], np.uint32)
@@ -74,8 +76,11 @@ def test_loads_without_flax_and_predicts_like_the_checkpoint(workdir, exported_f
   want = predict.Predictor(workdir, num_samples=K)(boxes, seeds=seeds)
   with np.load(tmp_path / 'out.npz') as got:
     assert got['goals'].shape == (3, K, 2) and got['boxes'].shape == (3, K, 45, 4)
+    # To float32 rounding, not bit for bit: XLA reads the convolution library from XLA_FLAGS
+    # when a process's backend starts, and this one's may have started before a test changed
+    # the variable the child inherits (a centre of ~1,500 px moves by one or two ulps).
     for key in ('goals', 'centers', 'boxes'):
-      np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-4, err_msg=key)
+      np.testing.assert_allclose(got[key], want[key], rtol=1e-6, atol=1e-4, err_msg=key)
 
 
 @pytest.mark.slow
@@ -129,12 +134,18 @@ def test_released_model_exports_to_the_same_boxes(tmp_path):
 
 def test_several_platforms_lower_on_a_cpu_machine(workdir, tmp_path):
   metadata, serialized = export.export_predictor(str(workdir), num_samples=K,
+                                                 ttst_threshold=2e-3,
                                                  platforms=('cpu', 'cuda', 'tpu'))
-  assert metadata['platforms'] == ['cpu', 'cuda', 'tpu']
+  assert metadata['platforms'] == ['cpu', 'cuda', 'tpu'] and metadata['ttst_threshold'] == 2e-3
   path = tmp_path / 'multi.jaxexport'
   exported.write(path, metadata, serialized)
   loaded = exported.load(path)
   assert loaded.num_samples == K and tuple(loaded.exported.platforms) == ('cpu', 'cuda', 'tpu')
+  assert loaded.rel_threshold == 2e-3
+  # Files written before the field existed sampled at 0.002 and say so when loaded.
+  del metadata['ttst_threshold']
+  exported.write(path, metadata, serialized)
+  assert exported.load(path).rel_threshold == 2e-3
 
 
 def _error(path: pathlib.Path) -> str:

@@ -61,7 +61,8 @@ def test_chunked_decode_and_box_fallback(predictor):
   whole = predictor(obs, rng=key)  # same shapes as above: no new compilation
   chunked = predict.predict_fn(predictor.model, predictor.variables, None, jnp.asarray(obs),
                                None, jax.random.split(key, 3), num_samples=4, ttst=True,
-                               scale=SCALE, canvas=CANVAS, decode_chunk=2)
+                               rel_threshold=predictor.rel_threshold, scale=SCALE,
+                               canvas=CANVAS, decode_chunk=2)
   np.testing.assert_array_equal(whole['goals'], chunked['goals'])
   np.testing.assert_allclose(whole['centers'], chunked['centers'], atol=1e-3)
   # Without a bbox module every box keeps the last observed size.

@@ -29,7 +29,7 @@ def test_sample_pixels_respects_threshold_and_mass():
   probs[0, 0, 0] = 1e-3  # below 0.002 * max = 6e-3: never drawn
   probs[1, 7, 11] = 0.5  # last pixel: the edge of the inverse CDF
   keys = jax.random.split(jax.random.key(0), 2)
-  draw = jax.vmap(lambda k, p: sampling.sample_pixels(k, p, 4000))
+  draw = jax.vmap(lambda k, p: sampling.sample_pixels(k, p, 4000, 0.002))
   xy = np.asarray(draw(keys, jnp.asarray(probs)))
   assert xy.shape == (2, 4000, 2)
   first = {tuple(p) for p in xy[0]}
@@ -67,9 +67,9 @@ def test_ttst_goals_shape_mass_and_determinism():
   blobs = [[(20.0, 15.0), (70.0, 40.0)], [(48.0, 32.0)]]
   logits = _blob_logits(blobs)
   keys = jax.random.split(jax.random.key(3), 2)
-  goals = np.asarray(sampling.ttst_goals(keys, logits, 20))
+  goals = np.asarray(sampling.ttst_goals(keys, logits, 20, rel_threshold=1e-4))
   assert goals.shape == (2, 20, 2) and goals.dtype == np.float32
-  np.testing.assert_array_equal(goals, np.asarray(sampling.ttst_goals(keys, logits, 20)))
+  np.testing.assert_array_equal(goals, np.asarray(sampling.ttst_goals(keys, logits, 20, rel_threshold=1e-4)))
   for n, centres in enumerate(blobs):
     # Every k-means goal lies in one of the blobs (where the sigmoid mass is).
     dist = np.linalg.norm(goals[n, 1:, None] - np.asarray(centres)[None], axis=-1)
@@ -80,9 +80,10 @@ def test_ttst_goals_shape_mass_and_determinism():
   nearest = np.linalg.norm(goals[0, 1:, None] - np.asarray(blobs[0])[None], axis=-1).argmin(1)
   assert set(nearest) == {0, 1}
   # A map's goals depend on its own key only, not on the rest of the batch.
-  alone = np.asarray(sampling.ttst_goals(keys[1:], logits[1:], 20))
+  alone = np.asarray(sampling.ttst_goals(keys[1:], logits[1:], 20, rel_threshold=1e-4))
   np.testing.assert_allclose(alone[0], goals[1], atol=1e-4)
-  other = np.asarray(sampling.ttst_goals(jax.random.split(jax.random.key(4), 2), logits, 20))
+  other = np.asarray(sampling.ttst_goals(jax.random.split(jax.random.key(4), 2), logits, 20,
+                                         rel_threshold=1e-4))
   assert not np.array_equal(goals, other)
 
 
@@ -98,4 +99,4 @@ def test_sample_goals_without_replacement():
   # The first draws come from the blob of high sigmoid values (~25 pixels near 1).
   near = sampling.sample_goals(keys, logits, 10)[0]
   assert np.linalg.norm(np.asarray(near) - [30.0, 30.0], axis=-1).max() < 5.0
-  assert np.asarray(sampling.goals(keys, logits, 20, ttst=False)).shape == (2, 20, 2)
+  assert np.asarray(sampling.goals(keys, logits, 20, ttst=False, rel_threshold=1e-4)).shape == (2, 20, 2)
