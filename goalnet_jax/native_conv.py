@@ -77,7 +77,9 @@ PIXEL_BLOCK = 32           # output pixels per step (two 16-row A tiles)
 COMPILE_FLAGS = ('-std=c++17', '-O3', '-shared', '-fPIC')
 BACKEND_FLAGS = {
     'amx': ('-march=sapphirerapids', '-DGOALNET_TILE_AMX=1'),
-    'emulated': ('-DGOALNET_TILE_AMX=0',),
+    # Built and run on this machine only (the cache key holds the CPU flags): -march=native
+    # gives the emulation hardware FMAs and vectors.
+    'emulated': ('-march=native', '-DGOALNET_TILE_AMX=0'),
 }
 FORWARD_TARGET = 'goalnet_tile_conv_forward_{}'
 WEIGHT_GRAD_TARGET = 'goalnet_tile_conv_weight_grad_{}'
@@ -123,7 +125,7 @@ def _build(backend: str) -> pathlib.Path:
   version = subprocess.run([compiler, '--version'], capture_output=True, text=True).stdout
   key = hashlib.sha256()
   for part in (SOURCE.read_bytes(), ' '.join(flags).encode(), version.encode(),
-               jaxlib.__version__.encode()):
+               jaxlib.__version__.encode(), ' '.join(sorted(_cpu_flags())).encode()):
     key.update(part)
   library = _cache_dir() / f'tile_conv_{backend}_{key.hexdigest()[:16]}.so'
   if library.exists():

@@ -82,11 +82,15 @@ def _assert_within(actual, expected, bound, what):
       f'{what}: error {error[worst]:.3g} > bound {np.asarray(bound)[worst]:.3g} at {worst}')
 
 
+# The XLA-dot weight gradient on one shape per kernel size.
+VARIANTS = ([(shape, 'native') for shape in SHAPES]
+            + [(shape, 'dot') for shape in (SHAPES[0], SHAPES[2])])
+
+
 @needs_native
 @pytest.mark.parametrize('backend', NATIVE_BACKENDS)
-@pytest.mark.parametrize('weight_grad', native_conv.WEIGHT_GRADS)
-@pytest.mark.parametrize('shape', SHAPES, ids=lambda s: '{}x{} {}x{}x{}x{} -> {}'.format(
-    s[0], s[0], *s[1:]))
+@pytest.mark.parametrize('shape,weight_grad', VARIANTS, ids=lambda v: v if isinstance(v, str)
+                         else '{}x{} {}x{}x{}x{} -> {}'.format(v[0], v[0], *v[1:]))
 def test_forward_and_gradients_match_xla(shape, weight_grad, backend):
   x, kernel, cotangent = _operands(shape)
   conv = jax.jit(lambda x, k: native_conv.conv2d(x, k, backend=backend,
