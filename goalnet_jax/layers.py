@@ -14,6 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from goalnet_jax import native_conv
 from goalnet_jax.heatmaps import avg_pool
 
 NORMS = ('none', 'batch', 'group', 'layer')
@@ -37,10 +38,41 @@ def check_choice(field: str, value: Any, allowed: Sequence[Any]) -> None:
     raise ValueError(f'{field} must be one of {tuple(allowed)}, got {value!r}')
 
 
+class NativeConv(nn.Module):
+  """A stride-1 'same' 1x1 / 3x3 convolution on ``goalnet_jax.native_conv`` (AMX tiles).
+
+  The parameters are those of the ``nn.Conv`` it stands for (``kernel`` of shape
+  (k, k, C, features) and ``bias``, float32, same initialisers), so checkpoints and
+  initialisation are interchangeable. Operands are rounded to bf16, products accumulate in
+  float32, the result is cast to ``dtype``. Leading batch axes beyond one are folded into it.
+  """
+  features: int
+  kernel_size: int
+  dtype: Any = jnp.bfloat16
+  bias_value: float = 0.0
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    size = self.kernel_size
+    kernel = self.param('kernel', kernel_init, (size, size, x.shape[-1], self.features))
+    bias = self.param('bias', nn.initializers.constant(self.bias_value), (self.features,))
+    images = x.reshape(-1, *x.shape[-3:])
+    y = native_conv.conv2d(images, kernel, bias).astype(self.dtype)
+    return y.reshape(*x.shape[:-1], self.features)
+
+
 def conv(features: int, kernel_size: int, *, strides: int = 1, dilation: int = 1,
          groups: int = 1, dtype: Any = jnp.float32, bias_value: float = 0.0,
-         name: str | None = None) -> nn.Conv:
-  """A biased convolution; stride-1 kernels are zero-padded to keep the size ("same")."""
+         name: str | None = None) -> nn.Module:
+  """A biased convolution; stride-1 kernels are zero-padded to keep the size ("same").
+
+  In bfloat16, the dense stride-1 1x1 and 3x3 ones run on the native AMX convolution where
+  ``native_conv.available()`` (XLA:CPU gets no AMX from its own convolutions); float32 and
+  every other convolution stay ``nn.Conv``.
+  """
+  if (jnp.dtype(dtype) == jnp.bfloat16 and strides == 1 and dilation == 1 and groups == 1
+      and kernel_size in native_conv.KERNEL_SIZES and native_conv.available()):
+    return NativeConv(features, kernel_size, dtype=dtype, bias_value=bias_value, name=name)
   pad = dilation * (kernel_size - 1) // 2 if strides == 1 else 0
   return nn.Conv(features, (kernel_size, kernel_size), strides=strides,
                  padding=((pad, pad), (pad, pad)), kernel_dilation=dilation,

@@ -191,6 +191,12 @@ def _resolve(requested: str) -> str:
   return native
 
 
+def available() -> bool:
+  """Whether ``conv2d`` runs natively here: a native backend resolves and JAX runs on the CPU
+  (the custom calls are CPU-only; a model on an accelerator keeps XLA's convolutions)."""
+  return jax.default_backend() == 'cpu' and resolve_backend() != 'xla'
+
+
 class _Config(NamedTuple):
   """The static (non-differentiable) part of a native convolution call."""
   backend: str

@@ -228,3 +228,42 @@ def test_unsupported_kernels_are_rejected():
     native_conv.conv2d(x, jnp.zeros((5, 5, 8, 8)))
   with pytest.raises(ValueError, match='weight_grad'):
     native_conv.conv2d(x, jnp.zeros((3, 3, 8, 8)), weight_grad='im2col')
+
+
+# ----------------------------------------------------------------------- the model's convolutions
+
+@needs_native
+def test_bf16_model_convolutions_route_to_the_native_path(monkeypatch):
+  import flax.linen as nn
+
+  from goalnet_jax import layers
+  monkeypatch.setenv(native_conv.BACKEND_ENV, NATIVE_BACKENDS[0])
+  assert isinstance(layers.conv(8, 3, dtype=jnp.bfloat16), layers.NativeConv)
+  assert isinstance(layers.conv(8, 1, dtype=jnp.bfloat16), layers.NativeConv)
+  for kept in (layers.conv(8, 3), layers.conv(8, 3, dtype=jnp.bfloat16, dilation=2),
+               layers.conv(8, 2, dtype=jnp.bfloat16, strides=2),
+               layers.conv(8, 7, dtype=jnp.bfloat16, groups=8)):
+    assert type(kept) is nn.Conv
+  monkeypatch.setenv(native_conv.BACKEND_ENV, 'xla')
+  assert type(layers.conv(8, 3, dtype=jnp.bfloat16)) is nn.Conv
+
+
+@needs_native
+def test_native_conv_module_is_a_drop_in_for_nn_conv(monkeypatch):
+  from goalnet_jax import layers
+  monkeypatch.setenv(native_conv.BACKEND_ENV, NATIVE_BACKENDS[0])
+  x = jax.random.normal(jax.random.key(0), (2, 1, 6, 10, 24))  # two leading batch axes
+  native = layers.conv(40, 3, dtype=jnp.bfloat16, bias_value=0.5)
+  monkeypatch.setenv(native_conv.BACKEND_ENV, 'xla')
+  reference = layers.conv(40, 3, dtype=jnp.bfloat16, bias_value=0.5)
+  variables = native.init(jax.random.key(1), x)
+  reference_variables = reference.init(jax.random.key(1), x)
+  jax.tree.map(np.testing.assert_array_equal, variables, reference_variables)
+  out = native.apply(variables, x)
+  assert out.shape == (2, 1, 6, 10, 40) and out.dtype == jnp.bfloat16
+  kernel = variables['params']['kernel']
+  expected = _reference_conv(_bf16(x[:, 0]), _bf16(kernel)) + 0.5
+  # One bf16 rounding of the result, on top of the float32 summation bound.
+  bound = (2 * 9 * 24 * UNIT_ROUNDOFF * _reference_conv(jnp.abs(_bf16(x[:, 0])), jnp.abs(
+      _bf16(kernel))) + np.abs(expected) * 2.0 ** -8)
+  _assert_within(out[:, 0], expected, bound, 'NativeConv')
