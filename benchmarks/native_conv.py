@@ -10,6 +10,11 @@ bf16 operands and float32 accumulation. Paths alternate order round by round so 
 of load hits all alike; each figure is the median over rounds of the per-round median, with the
 rounds' range. GFLOP/s count the nominal 2*N*H*W*9*Cin*Cout, not the channel padding.
 
+``--train-step`` adds the trajectory module's training step at 1/16 and batch 8
+(``benchmarks.cases.train_case``) in float32, in bfloat16 on XLA's convolutions
+(``GOALNET_NATIVE_CONV=xla``) and in bfloat16 with the model's stride-1 1x1/3x3 convolutions on
+the native path (``goalnet_jax.layers.NativeConv``), alternating round by round.
+
 Where the CPU has no AMX the native rows run the emulated tiles (``backend='emulated'``): they
 check the kernel's logic and its thread split, and are no measure of the AMX path's speed.
 Results: ``results.json`` and ``results.md`` in ``--out`` (default
@@ -141,6 +146,34 @@ def benchmark(case_names: list[str], backend: str, rounds: int, iters: int) -> d
   }
 
 
+def train_steps(backend: str, rounds: int, iters: int) -> list[dict[str, Any]]:
+  """Samples/s of the 1/16 batch-8 trajectory train step: float32, bf16 on XLA, bf16 native."""
+  from benchmarks import cases
+  settings = [('float32', 'xla'), ('bfloat16', 'xla'), ('bfloat16', backend)]
+  runs: dict[tuple[str, str], list[dict[str, Any]]] = {s: [] for s in settings}
+  previous = os.environ.get(native_conv.BACKEND_ENV)
+  try:
+    for r in range(rounds):
+      for dtype, convs in (settings if r % 2 == 0 else settings[::-1]):
+        os.environ[native_conv.BACKEND_ENV] = convs  # read when the model is traced
+        runs[dtype, convs].append(cases.train_case('trajectory', 'reduced', 8, dtype=dtype,
+                                                   iters=iters))
+        print(f'train step {dtype} ({convs}) round {r + 1}/{rounds} done', file=sys.stderr,
+              flush=True)
+  finally:
+    if previous is None:
+      os.environ.pop(native_conv.BACKEND_ENV, None)
+    else:
+      os.environ[native_conv.BACKEND_ENV] = previous
+  rows = []
+  for (dtype, convs), measured in runs.items():
+    rates = [m['samples_per_s'] for m in measured]
+    rows.append({'dtype': dtype, 'convolutions': convs, 'samples_per_s': statistics.median(rates),
+                 'round_samples_per_s': rates, 'compile_s': [m['compile_s'] for m in measured],
+                 'gflops_per_s': statistics.median(m['gflops_per_s'] for m in measured)})
+  return rows
+
+
 def _cpu_name() -> str:
   try:
     with open('/proc/cpuinfo') as cpuinfo:
@@ -180,7 +213,23 @@ def markdown(result: dict[str, Any]) -> str:
           f'Peaks (2048^3 dot, best of start and end): float32 {peaks["f32_dot"]:.0f} GFLOP/s, '
           f'bf16 operands with float32 accumulation {peaks["bf16_dot_f32_acc"]:.0f} GFLOP/s.\n\n'
           'Median over rounds (range of the round medians):\n\n'
-          + report.table(header, table_rows))
+          + report.table(header, table_rows) + _train_markdown(result.get('train_step')))
+
+
+def _train_markdown(rows: list[dict[str, Any]] | None) -> str:
+  if not rows:
+    return ''
+  base = rows[0]['samples_per_s']
+  table_rows = [[row['dtype'], row['convolutions'],
+                 '{:.3g} ({:.3g}–{:.3g})'.format(row['samples_per_s'],
+                                                min(row['round_samples_per_s']),
+                                                max(row['round_samples_per_s'])),
+                 f'{row["samples_per_s"] / base:.2f}x', f'{row["gflops_per_s"]:.3g}']
+                for row in rows]
+  return ('\nTrajectory-module train step, 1/16 canvas (96x128), batch 8 '
+          '(median over rounds, range):\n\n'
+          + report.table(['dtype', 'convolutions', 'samples/s', 'vs float32',
+                          'XLA-counted GFLOP/s'], table_rows))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -192,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
                       help="native backend (auto: amx where the CPU has it, else emulated)")
   parser.add_argument('--rounds', type=int, default=3)
   parser.add_argument('--iters', type=int, default=3, help='timed calls per path and round')
+  parser.add_argument('--train-step', action='store_true',
+                      help='also time the 1/16 batch-8 trajectory train step (float32, bf16 XLA, '
+                      'bf16 native)')
   parser.add_argument('--out', default=str(DEFAULT_OUT))
   args = parser.parse_args(argv)
   cases = [c.strip() for c in args.cases.split(',') if c.strip()]
@@ -208,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
           'above)', file=sys.stderr)
     return 2
   result = benchmark(cases, backend, args.rounds, args.iters)
+  if args.train_step:
+    result['train_step'] = train_steps(backend, args.rounds, args.iters)
+    result['load_average_after'] = list(os.getloadavg())
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   (out / 'results.json').write_text(json.dumps(result, indent=1) + '\n')
