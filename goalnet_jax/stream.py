@@ -330,6 +330,13 @@ def _image_size(text: str) -> tuple[int, int]:
   return height, width
 
 
+def _batch_sizes(text: str) -> tuple[int, ...]:
+  try:
+    return tuple(int(v) for v in text.split(','))
+  except ValueError:
+    raise argparse.ArgumentTypeError(f'expected comma-separated sizes, e.g. 1,4,8, got {text!r}')
+
+
 def run(args: argparse.Namespace) -> int:
   """Streams the tracks file (and video) through the model; returns the number of frames."""
   import cv2
@@ -358,7 +365,8 @@ def run(args: argparse.Namespace) -> int:
     stream = StreamingPredictor(model, fps=fps, image_size=image_size,
                                 num_samples=args.num_samples,
                                 deterministic=args.deterministic, seed=args.seed,
-                                predict_every=args.predict_every, max_gap_s=args.max_gap)
+                                predict_every=args.predict_every, max_gap_s=args.max_gap,
+                                batch_sizes=args.batch_sizes)
     predictions_path = pathlib.Path(args.predictions)
     predictions_path.parent.mkdir(parents=True, exist_ok=True)
     lines = stack.enter_context(predictions_path.open('w'))
@@ -420,6 +428,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                       help='predict at frames divisible by N only')
   parser.add_argument('--max-gap', type=float, default=DEFAULT_MAX_GAP_S,
                       help='seconds a track may be missing and still go on (interpolated)')
+  parser.add_argument('--batch-sizes', type=_batch_sizes,
+                      default=','.join(map(str, DEFAULT_BATCH_SIZES)),
+                      help='the batch sizes the tracks of a frame are padded to, one compiled '
+                           'shape each (then multiples of the largest)')
   args = parser.parse_args(argv)
   if args.predictions is None:
     args.predictions = str(pathlib.Path(args.tracks).with_suffix('.predictions.jsonl'))
