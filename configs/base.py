@@ -36,12 +36,22 @@ Keys:
   train.score_every: every N steps (0: never), also score the benchmark's way on a fixed seeded
     subset of eval_split: best of train.score_samples with TTST, C_MSE and CF_MSE
     (train.score_windows windows drawn with seed train.score_seed; the same numbers as
-    ``evaluate --split val --subset N --subset-seed S`` on those weights).
+    ``evaluate --split val --subset N --subset-seed S`` on those weights). The K decodes run
+    train.score_decode_chunk goals per trajectory-decoder call (``predict --decode-chunk``;
+    a divisor of score_samples): all 20 at once need ~17 GiB at 480x288 and batch 8.
   train.best_metric: what ranks the weights kept in workdir/best/ (lowest wins): 'cmse' (the
     deterministic validation C_MSE, every validation) or 'score_cmse' (the best-of-20 score,
     only at the steps that score; needs score_every > 0).
   train.eval_batch_size / async_checkpointing.
-  bbox.*: the bbox stage (Adam lr, batch, epochs, SmoothL1 beta, early-dropout p0 and epochs).
+  bbox.*: the bbox stage (SPEC §5): Adam ``learning_rate``, ``batch_size``, ``num_epochs``,
+    SmoothL1 ``smooth_l1_beta``, early dropout from ``dropout_p0`` to 0 over ``dropout_epochs``
+    (the authors' schedule, ``train_bbox.dropout_rate``). How the epochs run, with the authors'
+    values (their train_bbox-wh.py) here and ours in the CPU configs:
+    ``shuffle`` (authors: False, the windows in record order every epoch), ``drop_remainder``
+    (authors: False, the last partial batch is a step of its own), ``eval_every`` (authors: 1,
+    every epoch) and ``select_by`` (authors: 'wh_mse', the validation MSE of widths and heights;
+    or 'val_loss', the validation SmoothL1): the weights kept are those of the validated epoch
+    with the lowest ``select_by``.
 """
 
 from __future__ import annotations
@@ -112,6 +122,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.score_windows = 300
   config.train.score_seed = 0
   config.train.score_samples = 20
+  config.train.score_decode_chunk = 4
   config.train.best_metric = 'cmse'
   config.train.max_to_keep = 2
   config.train.eval_batch_size = 8
@@ -124,5 +135,8 @@ def get_config() -> ml_collections.ConfigDict:
   config.bbox.smooth_l1_beta = 1.0
   config.bbox.dropout_p0 = 0.05
   config.bbox.dropout_epochs = 500
-  config.bbox.eval_every = 100
+  config.bbox.shuffle = False
+  config.bbox.drop_remainder = False
+  config.bbox.eval_every = 1
+  config.bbox.select_by = 'wh_mse'
   return config

@@ -37,6 +37,10 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.eval_batch_size = 32
   config.bbox.num_epochs = 50
   config.bbox.dropout_epochs = 10
+  # Our bbox loop: shuffled full batches, the best SmoothL1 of every 10th epoch.
+  config.bbox.shuffle = True
+  config.bbox.drop_remainder = True
+  config.bbox.select_by = 'val_loss'
   config.bbox.eval_every = 10
   config.lock()
   return config

@@ -47,5 +47,10 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.eval_batch_size = 32
   config.bbox.num_epochs = 500
   config.bbox.dropout_epochs = 60
+  # Our bbox loop: shuffled full batches, the best SmoothL1 of every 100th epoch.
+  config.bbox.shuffle = True
+  config.bbox.drop_remainder = True
+  config.bbox.select_by = 'val_loss'
+  config.bbox.eval_every = 100
   config.lock()
   return config

@@ -2,7 +2,8 @@
 
 A training workdir holds::
 
-  workdir/config.json      the ml_collections config of the run, as JSON
+  workdir/config.json      the ml_collections config of the run, as JSON; its ``stage`` says
+                           what the folder holds (``all`` once both stages ran in it)
   workdir/checkpoints/     periodic full training states (Orbax; resuming continues exactly)
   workdir/best/            model variables of the best validation by train.best_metric (Orbax)
   workdir/bbox/            bbox-module variables, best by validation SmoothL1 (Orbax)
@@ -65,10 +66,26 @@ def model_from_config(config: ml_collections.ConfigDict):
   return models.GoalNet(**model_kwargs(config))
 
 
+# The folders each stage of training fills.
+STAGE_DIRS = {'goalnet': (PERIODIC_DIR, BEST_DIR), 'bbox': (BBOX_DIR,)}
+
+
+def _holds(folder: pathlib.Path) -> bool:
+  return folder.is_dir() and any(folder.iterdir())
+
+
 def save_config(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> None:
-  path = pathlib.Path(workdir) / CONFIG_FILE
-  path.parent.mkdir(parents=True, exist_ok=True)
-  path.write_text(config.to_json_best_effort(indent=2, sort_keys=True) + '\n')
+  """Writes ``workdir/config.json``. Its ``stage`` says what the folder holds: a stage run in a
+  folder that holds the other one's checkpoints (the bbox module trained after GoalNet, say)
+  writes ``all``, so the file never describes half of the folder."""
+  workdir = pathlib.Path(workdir)
+  fields = json.loads(config.to_json_best_effort())
+  ran = fields.get('stage')
+  if ran in STAGE_DIRS and any(_holds(workdir / name) for other, names in STAGE_DIRS.items()
+                               if other != ran for name in names):
+    fields['stage'] = 'all'
+  workdir.mkdir(parents=True, exist_ok=True)
+  (workdir / CONFIG_FILE).write_text(json.dumps(fields, indent=2, sort_keys=True) + '\n')
 
 
 def load_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
@@ -212,7 +229,6 @@ def export_for_inference(workdir: str | pathlib.Path, dest: str | pathlib.Path, 
   config, variables, bbox_variables = load_for_inference(workdir)
   if data_dir is not None:
     config.data.data_dir = data_dir
-  save_config(config, dest)
   # (folder, variables, the metric train.py / train_bbox.py rank that folder by; best/ says
   # which in its meta, 'cmse' before train.best_metric existed)
   parts = [(BEST_DIR, variables, None)]
@@ -230,6 +246,7 @@ def export_for_inference(workdir: str | pathlib.Path, dest: str | pathlib.Path, 
            metrics={best_metric: metric} if ranked else None)
   if (workdir / METRICS_FILE).exists():
     shutil.copyfile(workdir / METRICS_FILE, dest / METRICS_FILE)
+  save_config(config, dest)  # after the checkpoints: its stage says what dest holds
   return dest
 
 

@@ -72,3 +72,19 @@ def test_loading_a_read_only_checkpoint_logs_no_orbax_warnings(tmp_path, caplog,
   assert 'read_only' not in printed.out + printed.err
   _, want_variables, want_bbox = checkpoints.load_for_inference(source)
   jax.tree.map(np.testing.assert_array_equal, (variables, bbox), (want_variables, want_bbox))
+
+
+def test_config_json_says_what_the_workdir_holds(tmp_path):
+  config = checkpoints.load_config(make_workdir(tmp_path / 'goalnet', with_bbox=False))
+  config.stage = 'bbox'
+  checkpoints.save_config(config, tmp_path / 'fresh')  # an empty folder: only what ran
+  assert checkpoints.load_config(tmp_path / 'fresh').stage == 'bbox'
+  # The bbox stage trained in a GoalNet workdir: the folder holds both.
+  checkpoints.save_config(config, tmp_path / 'goalnet')
+  assert checkpoints.load_config(tmp_path / 'goalnet').stage == 'all'
+  config.stage = 'goalnet'
+  checkpoints.save_config(config, tmp_path / 'goalnet')
+  assert checkpoints.load_config(tmp_path / 'goalnet').stage == 'goalnet'
+  (tmp_path / 'goalnet' / checkpoints.BBOX_DIR / '1').mkdir(parents=True)
+  checkpoints.save_config(config, tmp_path / 'goalnet')
+  assert checkpoints.load_config(tmp_path / 'goalnet').stage == 'all'

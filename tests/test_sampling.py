@@ -100,3 +100,65 @@ def test_sample_goals_without_replacement():
   near = sampling.sample_goals(keys, logits, 10)[0]
   assert np.linalg.norm(np.asarray(near) - [30.0, 30.0], axis=-1).max() < 5.0
   assert np.asarray(sampling.goals(keys, logits, 20, ttst=False, rel_threshold=1e-4)).shape == (2, 20, 2)
+
+
+def test_flat_cdf_never_rises_over_zero_mass():
+  rng = np.random.default_rng(0)
+  mass = rng.uniform(0, 1, 50_000).astype(np.float32) ** 8
+  mass[rng.uniform(size=mass.size) < 0.7] = 0.0  # long runs of zeros between tiny masses
+  cdf = np.asarray(sampling._flat_cdf(jnp.asarray(mass), axis=0))
+  previous = np.concatenate([[0.0], cdf[:-1]])
+  assert (cdf >= previous).all()
+  np.testing.assert_array_equal(cdf[mass == 0], previous[mass == 0])
+
+
+def test_ten_million_draws_never_hit_a_zeroed_pixel_and_follow_the_map():
+  """SPEC §6: a pixel below the threshold is never drawn, and the others in proportion."""
+  from scipy import stats
+  h, w, threshold = 96, 128, 1e-4
+  rng = np.random.default_rng(1)
+  probs = np.zeros((h, w), np.float32)
+  kept = rng.choice(h * w, 60, replace=False)
+  probs.flat[kept[:20]] = threshold  # exactly at the threshold: kept
+  probs.flat[kept[20:40]] = rng.uniform(threshold, 1e-2, 20)
+  probs.flat[kept[40:]] = rng.uniform(0.1, 1.0, 20)
+  probs.flat[kept[-1]] = 1.0  # the maximum
+  below = rng.choice(np.setdiff1d(np.arange(h * w), kept), 300, replace=False)
+  probs.flat[below] = 0.99 * threshold  # zeroed by the threshold, between zero pixels
+  draw = jax.jit(lambda key: sampling.sample_pixels(key, jnp.asarray(probs), 1_000_000,
+                                                    threshold))
+  counts = np.zeros(h * w, np.int64)
+  for i in range(10):
+    xy = np.asarray(draw(jax.random.key(i))).astype(np.int64)
+    counts += np.bincount(xy[:, 1] * w + xy[:, 0], minlength=h * w)
+  assert counts.sum() == 10_000_000
+  positive = np.zeros(h * w, bool)
+  positive[kept] = True
+  assert counts[~positive].sum() == 0
+  expected = probs.ravel()[positive].astype(np.float64)
+  expected *= counts.sum() / expected.sum()
+  assert expected.min() > 5  # every kept pixel, the 1e-4 ones too, is expected ~17 times
+  assert stats.chisquare(counts[positive], expected).pvalue > 1e-3
+
+
+def test_one_ttst_goal_is_the_soft_argmax_alone():
+  logits = _blob_logits([[(20.0, 15.0), (70.0, 40.0)]])
+  one = np.asarray(sampling.goals(jax.random.split(jax.random.key(0), 1), logits, 1,
+                                  ttst=True, rel_threshold=1e-4))
+  other_key = np.asarray(sampling.goals(jax.random.split(jax.random.key(5), 1), logits, 1,
+                                        ttst=True, rel_threshold=1e-4))
+  many = np.asarray(sampling.ttst_goals(jax.random.split(jax.random.key(0), 1), logits, 20,
+                                        rel_threshold=1e-4))
+  assert one.shape == (1, 1, 2)
+  np.testing.assert_array_equal(one, other_key)  # no sampling: the key does not matter
+  np.testing.assert_array_equal(one[:, 0], many[:, 0])
+
+
+def test_the_threshold_decides_which_pixels_are_drawn():
+  probs = np.zeros((1, 8, 12), np.float32)
+  probs[0, 1, 1], probs[0, 6, 10] = 1.0, 5e-4
+  keys = jax.random.split(jax.random.key(2), 1)
+  draw = jax.vmap(lambda k, p, t: sampling.sample_pixels(k, p, 20_000, t), (0, 0, None))
+  loose = {tuple(p) for p in np.asarray(draw(keys, jnp.asarray(probs), 1e-4))[0]}
+  strict = {tuple(p) for p in np.asarray(draw(keys, jnp.asarray(probs), 2e-3))[0]}
+  assert loose == {(1.0, 1.0), (10.0, 6.0)} and strict == {(1.0, 1.0)}

@@ -52,9 +52,25 @@ def small_config(data_dir):
   return config
 
 
-def _params(workdir):
-  _, variables, _ = checkpoints.load_for_inference(workdir / checkpoints.PERIODIC_DIR)
+def _params(workdir, step=None):
+  """Params of the latest periodic checkpoint, or of ``step``."""
+  folder = workdir / checkpoints.PERIODIC_DIR
+  _, variables, _ = checkpoints.load_for_inference(folder if step is None else folder / str(step))
   return variables['params']
+
+
+def two_epoch_config(data_dir):
+  """``small_config``'s two epochs (34 steps), every periodic checkpoint kept."""
+  config = small_config(data_dir)
+  config.train.max_to_keep = None
+  return config
+
+
+@pytest.fixture(scope='module')
+def two_epochs(data_dir, tmp_path_factory):
+  """One uninterrupted two-epoch run, shared: (workdir, returned metrics)."""
+  workdir = tmp_path_factory.mktemp('two_epochs')
+  return workdir, train.train_and_evaluate(two_epoch_config(data_dir), workdir)
 
 
 def test_a_few_steps_lower_the_loss(data_dir):
@@ -92,40 +108,48 @@ def _interrupt_after(monkeypatch, num_batches):
   monkeypatch.setattr(train, 'train_batches', batches)
 
 
-def test_resume_continues_exactly(data_dir, tmp_path, monkeypatch):
-  config = small_config(data_dir)
-  full = train.train_and_evaluate(config, tmp_path / 'full')
+def test_resume_continues_exactly(data_dir, two_epochs, tmp_path, monkeypatch):
+  config = two_epoch_config(data_dir)
+  full_dir, full = two_epochs
   with monkeypatch.context() as m:
     # Step 28 is in epoch 2; the last checkpoint (step 25) is after the first plateau step.
     _interrupt_after(m, 28)
     with pytest.raises(_Interrupted):
       train.train_and_evaluate(config, tmp_path / 'resumed')
   resumed = train.train_and_evaluate(config, tmp_path / 'resumed')
-  jax.tree.map(np.testing.assert_array_equal, _params(tmp_path / 'full'),
-               _params(tmp_path / 'resumed'))
+  jax.tree.map(np.testing.assert_array_equal, _params(full_dir), _params(tmp_path / 'resumed'))
   assert resumed == full
-  lines = [json.loads(l) for l in (tmp_path / 'full' / 'metrics.jsonl').read_text().splitlines()]
+  lines = [json.loads(l) for l in (full_dir / 'metrics.jsonl').read_text().splitlines()]
   validations = [l for l in lines if 'cmse' in l]
   assert [v['epoch'] for v in validations] == [0, 1]
   assert all(np.isfinite(v['cmse']) and v['cmse'] > 0 for v in validations)
   # Best-by-C_MSE variables and the config are what inference loads.
-  loaded_config, variables, bbox = checkpoints.load_for_inference(tmp_path / 'full')
+  loaded_config, variables, bbox = checkpoints.load_for_inference(full_dir)
   assert loaded_config.data.scale == config.data.scale and bbox is None
   assert set(variables['params']) == {'encoder', 'goal_decoder', 'traj_decoder'}
 
 
-def test_mid_epoch_validation_only_records(data_dir, tmp_path):
-  config = small_config(data_dir)
-  plain = train.train_and_evaluate(config, tmp_path / 'plain')
+def test_mid_epoch_validation_only_records(data_dir, two_epochs, tmp_path):
+  plain_dir, _ = two_epochs
+  config = two_epoch_config(data_dir)
   config.train.eval_every = 5
-  with_curve = train.train_and_evaluate(config, tmp_path / 'curve')
-  # 17 steps per epoch: validation at 5, 10, 15 and the epoch end, in both epochs.
-  lines = [json.loads(l) for l in (tmp_path / 'curve' / 'metrics.jsonl').read_text().splitlines()]
-  assert [l['step'] for l in lines if 'cmse' in l] == [5, 10, 15, 17, 20, 25, 30, 34]
-  # The training itself (params, plateau, end-of-epoch metrics) is unchanged.
-  assert with_curve == plain
-  jax.tree.map(np.testing.assert_array_equal, _params(tmp_path / 'plain'),
-               _params(tmp_path / 'curve'))
+  # One epoch and 8 steps: past the end-of-epoch plateau step at 17, two validations later.
+  config.train.num_train_steps = 25
+  train.train_and_evaluate(config, tmp_path / 'curve')
+  read = lambda workdir: [json.loads(l) for l in (workdir / 'metrics.jsonl').read_text(
+      ).splitlines()]
+  lines, plain = read(tmp_path / 'curve'), read(plain_dir)
+  # 17 steps per epoch: validation at 5, 10, 15, the epoch end and 20, 25 (the stop).
+  assert [l['step'] for l in lines if 'cmse' in l] == [5, 10, 15, 17, 20, 25]
+  # The training itself (losses, learning rate after the plateau step, the epoch's validation,
+  # the weights) is that of the run without mid-epoch validation.
+  training = lambda rows: [(r['step'], r['train_loss'], r['lr']) for r in rows
+                           if 'train_loss' in r and r['step'] <= 25]
+  assert training(lines) == training(plain)
+  epoch_end = lambda rows: next({k: r[k] for k in ('val_loss', 'cmse', 'cfmse', 'lr')}
+                                for r in rows if r['step'] == 17 and 'cmse' in r)
+  assert epoch_end(lines) == epoch_end(plain)
+  jax.tree.map(np.testing.assert_array_equal, _params(plain_dir, 25), _params(tmp_path / 'curve'))
   best_step = min((l for l in lines if 'cmse' in l), key=lambda l: l['cmse'])['step']
   best = checkpoints.manager(tmp_path / 'curve' / checkpoints.BEST_DIR, max_to_keep=1,
                              best_metric='cmse')
@@ -256,19 +280,51 @@ def test_frozen_trunk_has_no_optimizer_state(data_dir):
   assert jnp.all(updates['encoder']['kernel'] != 0)
 
 
-def test_bbox_stage_trains_with_early_dropout(data_dir, tmp_path):
+def test_bbox_dropout_follows_the_authors_schedule():
+  config = demo.get_config()
+  config.unlock()
+  config.bbox.dropout_p0, config.bbox.dropout_epochs = 0.05, 500
+  # Their module starts at p0 and takes np.linspace(p0, 0, 500)[e] after each epoch e < 500.
+  schedule = np.linspace(0.05, 0.0, 500)
+  want = [0.05] + [schedule[min(e - 1, 499)] for e in range(1, 700)]
+  got = [train_bbox.dropout_rate(config, e) for e in range(700)]
+  np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+  config.bbox.dropout_epochs = 0
+  assert train_bbox.dropout_rate(config, 0) == 0.0
+
+
+def test_bbox_batches_in_record_order_keep_the_partial_batch():
+  key = jax.random.key(0)
+  order, valid = train_bbox.batch_order(key, 10, 4, shuffle=False, drop_remainder=False)
+  np.testing.assert_array_equal(np.asarray(order)[np.asarray(valid)], np.arange(10))
+  assert order.shape == (3, 4) and np.asarray(valid).sum(axis=1).tolist() == [4, 4, 2]
+  order, valid = train_bbox.batch_order(key, 10, 4, shuffle=True, drop_remainder=True)
+  assert order.shape == (2, 4) and np.asarray(valid).all()
+  assert len(set(np.asarray(order).ravel())) == 8
+  assert not np.array_equal(np.sort(np.asarray(order).ravel()), np.asarray(order).ravel())
+
+
+@pytest.mark.parametrize('loop', ['authors', 'ours'])
+def test_bbox_stage_trains_with_early_dropout(data_dir, tmp_path, loop):
   config = small_config(data_dir)
   config.data.train_split = 'train'
   config.bbox.num_epochs = 6
   config.bbox.dropout_epochs = 4
   config.bbox.eval_every = 1
-  assert [train_bbox.dropout_rate(config, e) for e in (0, 2, 4, 5)] == pytest.approx(
-      [config.bbox.dropout_p0, config.bbox.dropout_p0 / 2, 0.0, 0.0])
+  if loop == 'authors':  # configs/base.py: record order, partial batch kept, best wh_mse
+    config.bbox.shuffle, config.bbox.drop_remainder, config.bbox.select_by = (
+        False, False, 'wh_mse')
   best = train_bbox.train_and_evaluate(config, tmp_path)
   lines = [json.loads(l) for l in (tmp_path / 'metrics.jsonl').read_text().splitlines()]
   assert len(lines) == 6 and lines[-1]['val_loss'] < lines[0]['val_loss']
-  assert best['bbox_val_loss'] == min(l['val_loss'] for l in lines)
-  assert (tmp_path / checkpoints.BBOX_DIR).is_dir()
+  select_by = config.bbox.select_by
+  chosen = min(lines, key=lambda l: l[select_by])
+  assert best['bbox_epoch'] == chosen['epoch'] and best['bbox_wh_mse'] == chosen['wh_mse']
+  step, meta = checkpoints.latest_meta(tmp_path / checkpoints.BBOX_DIR)
+  assert step == chosen['epoch'] + 1 and meta['metrics'][select_by] == chosen[select_by]
+  config.bbox.select_by = 'mse'
+  with pytest.raises(train.TrainingError, match='select_by'):
+    train_bbox.train_and_evaluate(config, tmp_path / 'bad')
 
 
 def test_the_bbox_stage_does_not_import_the_goalnet_trainer():
