@@ -12,23 +12,19 @@ Command line::
   python -m goalnet_jax.evaluate --predictions preds.npz --dataset jaad --data-root data/JAAD \\
       --split test
 
-A predictions file is an ``.npz`` (``np.savez``) holding, for every window of the split in the
-order of SPEC §2 (``--max-windows N``: the first N; ``--subset N``: the drawn ones, in order):
-
-  boxes  (N, K, 45, 4) float   K >= 1 futures ``[x1, y1, x2, y2]``, original pixels
-  video  (N,) str              e.g. ``video_0005``
-  ped    (N,) str              e.g. ``0_5_12b``
-  frame  (N,) int              frame of the last observed box (the window's 15th)
-
-The ids are checked against the split's windows (annotations under ``--data-root``, or the
-records under ``--data-dir``); the first window that differs, is missing or is extra is named.
+A predictions file (``goalnet_jax.windows``) holds K futures for every window of the split in
+the order of SPEC §2 (``--max-windows N``: the first N; ``--subset N``: the drawn ones, in
+order). The ids are checked against the split's windows (annotations under ``--data-root``, or
+the records under ``--data-dir``); the first window that differs, is missing or is extra is
+named, and so is the first box more than an image size outside its image.
 The best-of-K metrics use all K futures; the KDE-NLL is computed from them when K is at least
 ``--nll-samples`` (2,000, as in the papers). ``python -m goalnet_jax.predict --split`` writes
 this format for GoalNet. The default output prefix is ``<file>_eval_<split>`` beside the file.
 
 It prints one row of Table 2 (MSE 0.5/1.0/1.5 s, C_MSE, CF_MSE, NLL; SPEC §7) and writes it to
-``PREFIX.json`` and ``PREFIX.md`` (default prefix: ``<checkpoint>/eval_<split>``, or
-``results/eval_cv_<split>`` in the current directory for the baseline).
+``PREFIX.json`` and ``PREFIX.md`` (default prefix, in the current directory:
+``results/eval_<checkpoint folder name>_<split>``, or ``results/eval_cv_<split>`` for the
+baseline; the checkpoint's folder is never written to).
 
 ``--subset N`` scores N windows drawn at random without replacement (``--subset-seed``; the
 record indices are written to the JSON), for numbers on a representative sample of a split that
@@ -53,15 +49,13 @@ undefined. A window whose K boxes are degenerate all the same gives NaN, as scip
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib.util
 import json
 import math
 import os
 import pathlib
 import sys
-import zipfile
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -69,13 +63,11 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from goalnet_jax import baselines, metrics
+from goalnet_jax import baselines, metrics, windows
+from goalnet_jax.windows import OBSERVED_STEPS, Batch, split_windows
 
-OBSERVED_STEPS = 15
-FUTURE_STEPS = 45
 COLUMNS = (('mse_15', 'MSE 0.5s'), ('mse_30', 'MSE 1.0s'), ('mse_45', 'MSE 1.5s'),
            ('cmse', 'C_MSE'), ('cfmse', 'CF_MSE'), ('kde_nll', 'NLL'))
-Batch = dict[str, np.ndarray]
 PredictBatch = Callable[[Batch, int, bool, int], np.ndarray]
 
 
@@ -145,208 +137,6 @@ def evaluate_batches(batches: Iterable[Batch], predict_batch: PredictBatch, *,
   result = {key: value / count for key, value in sums.items()}
   result['num_windows'] = count
   return result
-
-
-# --- Batches -------------------------------------------------------------------------------
-
-
-def window_batches(boxes: np.ndarray, batch_size: int, indices: np.ndarray | None = None
-                   ) -> Iterator[Batch]:
-  """Fixed-size batches of (N, 60, 4) windows, the last padded (mask False, index -1).
-
-  ``indices`` are the windows' record indices (default 0…N-1); they seed the sampling.
-  """
-  indices = np.arange(len(boxes)) if indices is None else np.asarray(indices)
-  for start in range(0, len(boxes), batch_size):
-    chunk = boxes[start:start + batch_size]
-    valid = len(chunk)
-    pad = batch_size - valid
-    yield {'boxes': np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)]),
-           'mask': np.arange(batch_size) < valid,
-           'index': np.concatenate([indices[start:start + valid], np.full(pad, -1)])}
-
-
-def random_subset(num_windows: int, size: int, seed: int) -> np.ndarray:
-  """``size`` sorted record indices drawn without replacement from ``num_windows``."""
-  if not 0 < size <= num_windows:
-    raise EvaluationError(f'--subset: {size} windows asked of a split of {num_windows}')
-  return np.sort(np.random.default_rng(seed).choice(num_windows, size, replace=False))
-
-
-def limit_windows(batches: Iterable[Batch], max_windows: int | None) -> Iterator[Batch]:
-  """The windows with record index < max_windows (all when None), in batches of one size."""
-  for batch in batches:
-    if max_windows is None:
-      yield batch
-      continue
-    index = np.asarray(batch['index'])
-    mask = np.asarray(batch['mask'], bool) & (index >= 0) & (index < max_windows)
-    if not mask.any():
-      return
-    yield {**batch, 'mask': mask}
-
-
-def annotation_split(name: str, root: str | None, split: str):
-  """The ``data_prep.common.Windows`` (boxes and ids) of a split parsed from the annotations
-  (the synthetic generator at its default size for ``'synthetic'``)."""
-  from data_prep import jaad, pie, synthetic
-  if name == 'synthetic':
-    return synthetic.load_windows(split)
-  loaders = {'jaad': jaad.load_windows, 'pie': pie.load_windows}
-  if name not in loaders:
-    raise EvaluationError(f'--dataset: unknown dataset {name!r} (jaad, pie or synthetic)')
-  if root is None:
-    raise EvaluationError(f'--data-root: needed to parse {name} annotations')
-  return loaders[name](root, split)
-
-
-def annotation_windows(name: str, root: str | None, split: str) -> np.ndarray:
-  """(N, 60, 4) windows of a split parsed from the annotations (``data_prep``)."""
-  return annotation_split(name, root, split).boxes
-
-
-def record_split(data_dir: str, name: str, split: str):
-  """The ``data_prep.common.Windows`` (boxes and ids) of a split of the TFDS records."""
-  from data_prep import common
-  from goalnet_jax import input_pipeline
-  try:
-    source, _ = input_pipeline.open_split(data_dir, name, split)
-  except input_pipeline.DatasetNotFoundError as e:
-    raise EvaluationError(f'--data-dir: {e}') from None
-  records = [source[i] for i in range(len(source))]
-  text = lambda key: np.asarray([bytes(r[key]).decode() for r in records], str)
-  sizes = np.asarray([r['image_size'] for r in records], np.int64).reshape(-1, 2)
-  return common.Windows(
-      boxes=np.asarray([r['boxes'] for r in records], np.float64).reshape(
-          -1, common.WINDOW_LENGTH, 4),
-      video_ids=text('video_id'), set_ids=text('set_id'), ped_ids=text('ped_id'),
-      scene_frames=np.asarray([r['scene_frame'] for r in records], np.int64),
-      image_size=tuple(int(v) for v in sizes.max(axis=0)) if len(sizes) else (0, 0),
-      image_sizes=sizes)
-
-
-def split_windows(name: str, split: str, *, data_root: str | None = None,
-                  data_dir: str | None = None):
-  """The windows with their ids (``data_prep.common.Windows``) of a split, in SPEC §2 order:
-  parsed from the annotations under ``data_root`` (the generator for ``synthetic`` without
-  ``data_dir``), else read from the TFDS records under ``data_dir``."""
-  if data_root is not None or (name == 'synthetic' and data_dir is None):
-    return annotation_split(name, data_root, split)
-  if data_dir is None:
-    raise EvaluationError(f'--data-root or --data-dir: needed to find the {name} windows')
-  return record_split(data_dir, name, split)
-
-
-def selected_records(num_windows: int, args: argparse.Namespace) -> np.ndarray:
-  """Record indices that ``--subset`` / ``--max-windows`` (or neither: all) select."""
-  if args.subset is not None:
-    return random_subset(num_windows, args.subset, args.subset_seed)
-  return np.arange(num_windows if args.max_windows is None
-                   else min(num_windows, args.max_windows))
-
-
-# --- Predictions files ---------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class Predictions:
-  """A predictions file of any method (see the module docstring).
-
-  Attributes:
-    boxes: (N, K, 45, 4) float ``[x1, y1, x2, y2]``, original pixels.
-    video, ped: (N,) str; frame: (N,) int64, the frame of the last observed box.
-  """
-  boxes: np.ndarray
-  video: np.ndarray
-  ped: np.ndarray
-  frame: np.ndarray
-
-
-def write_predictions(path: str | pathlib.Path, boxes: np.ndarray, video: np.ndarray,
-                      ped: np.ndarray, frame: np.ndarray) -> None:
-  """Writes a predictions file (uncompressed ``.npz``)."""
-  path = pathlib.Path(path)
-  path.parent.mkdir(parents=True, exist_ok=True)
-  with path.open('wb') as file:  # np.savez would append '.npz' to any other suffix
-    np.savez(file, boxes=boxes, video=np.asarray(video, str), ped=np.asarray(ped, str),
-             frame=np.asarray(frame, np.int64))
-
-
-def load_predictions(path: str | pathlib.Path) -> Predictions:
-  """Reads and checks a predictions file.
-
-  Raises:
-    EvaluationError: one line naming the file and the field: not an ``.npz``, a missing field,
-      a wrong shape or dtype, fields of different lengths, non-finite boxes.
-  """
-  path = pathlib.Path(path)
-  if not path.is_file():
-    raise EvaluationError(f'{path}: no such file')
-  try:
-    data = np.load(path, allow_pickle=False)
-  except (OSError, ValueError, zipfile.BadZipFile) as e:
-    raise EvaluationError(f'{path}: not a readable .npz file ({e})') from None
-  if not isinstance(data, np.lib.npyio.NpzFile):
-    raise EvaluationError(f'{path}: a single array, expected an .npz with boxes, video, ped '
-                          'and frame')
-  fields = {}
-  with data:
-    for name in ('boxes', 'video', 'ped', 'frame'):
-      if name not in data.files:
-        raise EvaluationError(f'{path}: {name}: missing field')
-      try:
-        fields[name] = data[name]
-      except ValueError as e:  # object arrays need pickle
-        raise EvaluationError(f'{path}: {name}: {e} (save strings as a numpy str array)'
-                              ) from None
-  boxes = fields['boxes']
-  if (boxes.ndim != 4 or boxes.shape[2:] != (FUTURE_STEPS, 4) or 0 in boxes.shape[:2]
-      or not np.issubdtype(boxes.dtype, np.floating)):
-    raise EvaluationError(f'{path}: boxes: expected float (N, K, {FUTURE_STEPS}, 4) with N, K '
-                          f'>= 1, got {boxes.dtype} {boxes.shape}')
-  finite = np.isfinite(boxes).reshape(len(boxes), -1).all(axis=1)
-  if not finite.all():
-    raise EvaluationError(f'{path}: boxes: non-finite values in window {np.argmin(finite)}')
-  for name, kinds, what in (('video', 'US', 'str'), ('ped', 'US', 'str'),
-                            ('frame', 'iu', 'integer')):
-    value = fields[name]
-    if value.ndim != 1 or value.dtype.kind not in kinds:
-      raise EvaluationError(f'{path}: {name}: expected a 1-D {what} array, got {value.dtype} '
-                            f'{value.shape}')
-    if len(value) != len(boxes):
-      raise EvaluationError(f'{path}: {name}: {len(value)} entries, boxes has {len(boxes)} '
-                            'windows')
-  return Predictions(boxes=boxes, video=fields['video'].astype(str),
-                     ped=fields['ped'].astype(str), frame=fields['frame'].astype(np.int64))
-
-
-def check_window_ids(path: str | pathlib.Path, predictions: Predictions, windows,
-                     records: np.ndarray, what: str) -> None:
-  """The file holds exactly the windows ``records`` of ``windows``, in that order.
-
-  Raises:
-    EvaluationError: naming the first window that differs, is missing or is extra.
-  """
-  expected = (windows.video_ids[records], windows.ped_ids[records],
-              windows.scene_frames[records])
-  got = (predictions.video, predictions.ped, predictions.frame)
-  describe = lambda ids, i: f'video {ids[0][i]} ped {ids[1][i]} frame {ids[2][i]}'
-  common = min(len(records), len(predictions.video))
-  differs = np.zeros(common, bool)
-  for want, have in zip(expected, got):
-    differs |= want[:common] != have[:common]
-  if differs.any():
-    i = int(np.argmax(differs))
-    raise EvaluationError(f'{path}: window {i}: expected {describe(expected, i)}, got '
-                          f'{describe(got, i)} (windows must follow the order of {what}, '
-                          'SPEC §2)')
-  if len(predictions.video) < len(records):
-    raise EvaluationError(f'{path}: {len(predictions.video)} windows, {what} has '
-                          f'{len(records)}: window {common} ({describe(expected, common)}) '
-                          'is missing')
-  if len(predictions.video) > len(records):
-    raise EvaluationError(f'{path}: {len(predictions.video)} windows, {what} has '
-                          f'{len(records)}: window {common} ({describe(got, common)}) is extra')
 
 
 # --- Predictors ----------------------------------------------------------------------------
@@ -488,21 +278,21 @@ def score_predictions(args: argparse.Namespace, config: ml_collections.ConfigDic
   name = args.dataset or (config.data.name if config else None)
   if name is None:
     raise EvaluationError('--dataset: needed with --predictions (jaad, pie or synthetic)')
-  predictions = load_predictions(path)
+  predictions = windows.load_predictions(path)
   data_dir = args.data_dir or (config.data.get('data_dir') if config else None)
-  windows = split_windows(name, args.split, data_root=args.data_root, data_dir=data_dir)
-  records = selected_records(len(windows), args)
-  what = f'the {name} {args.split} split'
-  if args.subset is not None:
-    what = f'--subset {args.subset} (seed {args.subset_seed}) of {what}'
-  elif len(records) < len(windows):
-    what = f'the first {len(records)} windows (--max-windows) of {what}'
-  check_window_ids(path, predictions, windows, records, what)
+  split = split_windows(name, args.split, data_root=args.data_root, data_dir=data_dir)
+  records = windows.selected_records(len(split), subset=args.subset,
+                                     subset_seed=args.subset_seed, max_windows=args.max_windows)
+  what = windows.selection_name(f'the {name} {args.split} split', len(split), records,
+                                args.subset, args.subset_seed)
+  windows.check_window_ids(path, predictions, split, records, what)
+  windows.check_boxes_near_image(path, predictions.boxes, split.image_sizes[records])
   num_samples = predictions.boxes.shape[1]
   # The KDE-NLL is fitted to all K futures of the file, when there are enough of them.
   nll_samples = num_samples if args.nll_samples and num_samples >= args.nll_samples else 0
   positions = np.arange(len(records))  # batch 'index' = row of the file
-  result = evaluate_batches(window_batches(windows.boxes[records], args.batch_size, positions),
+  result = evaluate_batches(windows.window_batches(split.boxes[records], args.batch_size,
+                                                   positions),
                             predictions_batch_fn(predictions.boxes), num_samples=num_samples,
                             nll_samples=nll_samples,
                             total=math.ceil(len(records) / args.batch_size))
@@ -559,7 +349,8 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
       tqdm.tqdm.write('no bbox module in the checkpoint: the KDE-NLL is skipped (constant box '
                       'sizes make the 4-D KDE degenerate)')
       nll_samples = 0
-    prefix = args.output or str(pathlib.Path(args.checkpoint) / f'eval_{args.split}')
+    prefix = args.output or (f'results/eval_{pathlib.Path(args.checkpoint).resolve().name}_'
+                             f'{args.split}')
     settings.update(checkpoint=str(args.checkpoint), num_samples=num_samples,
                     ttst=predictor.ttst, ttst_threshold=predictor.rel_threshold,
                     nll_samples=nll_samples, seed=args.seed, scale=predictor.scale)
@@ -569,10 +360,12 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     if predictor is not None and predictor.uses_scene:
       raise EvaluationError('--data-root: annotations have no scenes; this model needs the '
                             'TFDS records built with clips')
-    boxes = annotation_windows(name, args.data_root, args.split)
-    records = selected_records(len(boxes), args)
+    boxes = windows.annotation_windows(name, args.data_root, args.split)
+    records = windows.selected_records(len(boxes), subset=args.subset,
+                                       subset_seed=args.subset_seed,
+                                       max_windows=args.max_windows)
     total_windows = len(records)
-    batches = window_batches(boxes[records], args.batch_size, records)
+    batches = windows.window_batches(boxes[records], args.batch_size, records)
     settings['source'] = args.data_root or 'synthetic generator'
   else:
     from goalnet_jax import input_pipeline
@@ -584,13 +377,13 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
       records = None
       source, _ = input_pipeline.open_split(data_dir, name, args.split)
       if args.subset is not None:
-        records = random_subset(len(source), args.subset, args.subset_seed)
+        records = windows.random_subset(len(source), args.subset, args.subset_seed)
       dataset = input_pipeline.create_dataset(
           data_dir, name, args.split, batch_size=args.batch_size, scale=scale, train=False,
           with_scene=bool(predictor and predictor.uses_scene), records=records)
     except (input_pipeline.DatasetNotFoundError, ValueError) as e:
       raise EvaluationError(f'--data-dir: {e}') from None
-    batches = limit_windows(dataset, args.max_windows)
+    batches = windows.limit_windows(dataset, args.max_windows)
     total_windows = len(source) if records is None else len(records)
     if args.max_windows is not None:
       total_windows = min(total_windows, args.max_windows)
@@ -611,7 +404,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = parse_args(argv)
   try:
     method, result, prefix = run(args)
-  except (EvaluationError, checkpoints.CheckpointError, data_common.DatasetError) as e:
+  except (EvaluationError, windows.SplitError, checkpoints.CheckpointError,
+          data_common.DatasetError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
   print(markdown_table(method, result), end='')

@@ -20,7 +20,7 @@ Command line::
       --output preds.json
   # Every window of a split, as the predictions file that evaluate --predictions scores:
   python -m goalnet_jax.predict --checkpoint WORKDIR --split test --format npz \\
-      --data-root data/JAAD --output preds.npz [--max-windows N]
+      --data-root data/JAAD --output preds.npz [--max-windows N | --subset N --subset-seed 0]
 
 Input JSON::
 
@@ -59,10 +59,9 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 
-from goalnet_jax import geometry, heatmaps, metrics, models, sampling
+from goalnet_jax import geometry, heatmaps, metrics, models, sampling, windows
+from goalnet_jax.windows import FUTURE_STEPS, OBSERVED_STEPS
 
-OBSERVED_STEPS = 15
-FUTURE_STEPS = 45
 DEFAULT_NUM_SAMPLES = 20
 
 
@@ -475,44 +474,49 @@ def predict_file(predictor: Predictor | ExportedPredictor, input_path: str | pat
 def predict_split(predictor: Predictor | ExportedPredictor, output_path: str | pathlib.Path, *,
                   dataset: str, split: str, data_root: str | None = None,
                   data_dir: str | None = None, batch_size: int = 8, seed: int = 0,
-                  max_windows: int | None = None) -> int:
+                  max_windows: int | None = None, subset: int | None = None,
+                  subset_seed: int = 0) -> int:
   """Predicts the windows of a split and writes the predictions file of ``evaluate
   --predictions`` (boxes, video, ped, frame); returns the number of windows.
 
   Windows come from the annotations under ``data_root`` or the records under ``data_dir``
-  (``evaluate.split_windows``; scenes only from records), in SPEC §2 order, the first
-  ``max_windows`` of them when given. Window i is predicted with seed ``track_seeds(seed,
-  N)[i]``, so the first windows' futures do not depend on ``max_windows``.
+  (``windows.split_windows``; scenes only from records), in SPEC §2 order: all of them, the
+  first ``max_windows`` or the ``subset`` drawn with ``subset_seed``
+  (``windows.selected_records``: the windows ``evaluate --subset`` scores). The window of
+  record r is predicted with seed ``track_seeds(seed, N)[r]``, so its futures do not depend on
+  which others are selected.
 
   Raises:
     PredictInputError: a scene model without records.
+    windows.SplitError: no such split, or a selection it cannot hold.
   """
-  from goalnet_jax import evaluate
-  windows = evaluate.split_windows(dataset, split, data_root=data_root, data_dir=data_dir)
-  count = len(windows) if max_windows is None else min(len(windows), max_windows)
-  seeds = track_seeds(seed, count)
+  split_windows = windows.split_windows(dataset, split, data_root=data_root, data_dir=data_dir)
+  records = windows.selected_records(len(split_windows), subset=subset, subset_seed=subset_seed,
+                                     max_windows=max_windows)
+  seeds = track_seeds(seed, len(split_windows))
   if predictor.uses_scene:
     from goalnet_jax import input_pipeline
     if data_root is not None or data_dir is None:
       raise PredictInputError('--data-dir: this model uses the scene, which only the TFDS '
                               'records built with clips hold')
-    batches = evaluate.limit_windows(input_pipeline.create_dataset(
+    batches = windows.limit_windows(input_pipeline.create_dataset(
         data_dir, dataset, split, batch_size=batch_size, scale=predictor.scale, train=False,
-        with_scene=True), count)
+        with_scene=True, records=records if subset is not None else None), max_windows)
   else:
-    batches = evaluate.window_batches(windows.boxes[:count].astype(np.float32), batch_size)
-  boxes = np.zeros((count, predictor.num_samples, FUTURE_STEPS, 4), np.float32)
-  for batch in tqdm.tqdm(batches, total=math.ceil(count / batch_size), desc='predict',
+    batches = windows.window_batches(split_windows.boxes[records].astype(np.float32),
+                                     batch_size, records)
+  boxes = np.zeros((len(records), predictor.num_samples, FUTURE_STEPS, 4), np.float32)
+  for batch in tqdm.tqdm(batches, total=math.ceil(len(records) / batch_size), desc='predict',
                          unit='batch'):
     index = np.asarray(batch['index'])
     valid = np.asarray(batch['mask'], bool) & (index >= 0)
-    # Padding rows borrow window 0's seed; their futures are dropped.
+    # Padding rows borrow record 0's seed; their futures are dropped.
     out = predictor(np.asarray(batch['boxes'][:, :OBSERVED_STEPS]), batch.get('scene'),
                     seeds=seeds[np.where(valid, index, 0)])
-    boxes[index[valid]] = out['boxes'][valid]
-  evaluate.write_predictions(output_path, boxes, windows.video_ids[:count],
-                             windows.ped_ids[:count], windows.scene_frames[:count])
-  return count
+    boxes[np.searchsorted(records, index[valid])] = out['boxes'][valid]
+  windows.write_predictions(output_path, boxes, split_windows.video_ids[records],
+                            split_windows.ped_ids[records], split_windows.scene_frames[records])
+  return len(records)
 
 
 def load_predictor(args: argparse.Namespace) -> Predictor | ExportedPredictor:
@@ -575,6 +579,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--data-dir', help="with --split: the TFDS records (default: the "
                       "checkpoint config's data_dir)")
   parser.add_argument('--max-windows', type=int, help='with --split: the first N windows only')
+  parser.add_argument('--subset', type=int, help='with --split: N windows drawn at random from '
+                      'the split (see --subset-seed), the ones evaluate --subset scores')
+  parser.add_argument('--subset-seed', type=int, default=0, help='seed of --subset')
   parser.add_argument('--num-samples', type=int,
                       help=f'K futures per track (default {DEFAULT_NUM_SAMPLES}; an exported '
                       'file has its own)')
@@ -589,7 +596,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                            'in chunks of 4')
   args = parser.parse_args(argv)
   from data_prep import common as data_common
-  from goalnet_jax import checkpoints, evaluate
+  from goalnet_jax import checkpoints
   try:
     output_format = args.format or ('json' if args.input else 'npz')
     if output_format != ('json' if args.input else 'npz'):
@@ -597,9 +604,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.batch_size < 1:
       raise PredictInputError('--batch-size must be >= 1')
     if args.input and any(v is not None for v in (args.dataset, args.data_root, args.data_dir,
-                                                  args.max_windows)):
-      raise PredictInputError('--dataset, --data-root, --data-dir and --max-windows go with '
-                              '--split')
+                                                  args.max_windows, args.subset)):
+      raise PredictInputError('--dataset, --data-root, --data-dir, --max-windows and --subset '
+                              'go with --split')
     if args.max_windows is not None and args.max_windows < 1:
       raise PredictInputError('--max-windows must be >= 1')
     predictor = load_predictor(args)
@@ -617,8 +624,9 @@ def main(argv: Sequence[str] | None = None) -> int:
       count = predict_split(predictor, args.output, dataset=dataset, split=args.split,
                             data_root=args.data_root, data_dir=data_dir,
                             batch_size=args.batch_size, seed=args.seed,
-                            max_windows=args.max_windows)
-  except (PredictInputError, checkpoints.CheckpointError, evaluate.EvaluationError,
+                            max_windows=args.max_windows, subset=args.subset,
+                            subset_seed=args.subset_seed)
+  except (PredictInputError, checkpoints.CheckpointError, windows.SplitError,
           data_common.DatasetError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2

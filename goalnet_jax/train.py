@@ -224,7 +224,14 @@ def create_train_state(config: ml_collections.ConfigDict, model, mesh) -> TrainS
 
 @functools.lru_cache(maxsize=8)
 def _jitted_init(model, height: int, width: int, with_scene: bool, mesh):
-  """Jitted rng -> (params, other collections, state rng); cached (compiling it is slow)."""
+  """Jitted rng -> (params, other collections, state rng); cached (compiling it is slow).
+
+  Compiling is slow because of the initialisers, not the forward pass that ``model.init``
+  traces (XLA drops it: no output depends on it). ``model.lazy_init`` on shape-only inputs,
+  which skips the forward pass, compiled in about the same time and gave the same variables
+  (configs/jaad_cpu.py, 96x128: 127 s against 139 s, 2 shared CPU cores under load 8), so the
+  plain ``init`` stays.
+  """
 
   def init(rng):
     init_rng, state_rng = jax.random.split(rng)
@@ -427,12 +434,11 @@ def evaluate(state: TrainState, eval_fn, config: ml_collections.ConfigDict, mesh
 def score_batches(config: ml_collections.ConfigDict) -> list[dict]:
   """The fixed seeded subset of eval_split that ``score`` predicts, in memory (all of it on
   every process: scoring is a few hundred windows)."""
-  from goalnet_jax import evaluate as evaluate_lib
-  from goalnet_jax import input_pipeline
+  from goalnet_jax import input_pipeline, windows
   source, _ = input_pipeline.open_split(config.data.data_dir, config.data.name,
                                         config.data.eval_split)
-  records = evaluate_lib.random_subset(len(source), config.train.score_windows,
-                                       config.train.score_seed)
+  records = windows.random_subset(len(source), config.train.score_windows,
+                                  config.train.score_seed)
   return list(input_pipeline.create_dataset(
       config.data.data_dir, config.data.name, config.data.eval_split,
       batch_size=config.train.eval_batch_size, scale=config.data.scale, train=False,
@@ -445,13 +451,15 @@ def score(state: TrainState, model, config: ml_collections.ConfigDict, batches: 
 
   The numbers equal ``python -m goalnet_jax.evaluate --checkpoint W --split <eval_split>
   --subset <score_windows> --subset-seed <score_seed> --num-samples <score_samples>`` on these
-  weights (same sampling keys); only the centre metrics are kept, since the bbox module is
-  trained after GoalNet. Constant velocity's figures on the same windows come with them.
+  weights (same sampling keys; the K decodes run ``train.score_decode_chunk`` goals at a time,
+  which changes them only by float rounding); only the centre metrics are kept, since the bbox
+  module is trained after GoalNet. Constant velocity's figures on the same windows come with them.
   """
   from goalnet_jax import evaluate as evaluate_lib
   from goalnet_jax import predict
-  # Each process predicts the whole subset from its own replica of the weights.
-  variables = jax.tree.map(lambda x: x.addressable_data(0), model_variables(state))
+  # Each process predicts the whole subset from the replicated training weights as they lie
+  # (a copy to one device would be another input placement, so another compile).
+  variables = model_variables(state)
   canvas = canvas_size(config)
 
   def predict_batch(batch, num_samples, ttst, salt):
@@ -460,7 +468,9 @@ def score(state: TrainState, model, config: ml_collections.ConfigDict, batches: 
     return predict.predict_fn(model, variables, None, jnp.asarray(batch['boxes'][:, :NUM_OBSERVED]),
                               scene, keys, num_samples=num_samples, ttst=ttst,
                               rel_threshold=config.data.ttst_threshold,
-                              scale=config.data.scale, canvas=canvas)['boxes']
+                              scale=config.data.scale, canvas=canvas,
+                              decode_chunk=math.gcd(num_samples,
+                                                    config.train.score_decode_chunk))['boxes']
 
   result = evaluate_lib.evaluate_batches(batches, predict_batch,
                                          num_samples=config.train.score_samples, ttst=True,

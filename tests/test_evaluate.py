@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goalnet_jax import baselines, evaluate
+from goalnet_jax import baselines, evaluate, windows
 from helpers import make_workdir
 
 
@@ -53,14 +53,14 @@ def _noisy_cv(batch, num_samples, ttst, salt):
 def test_results_do_not_depend_on_batch_size():
   from data_prep import synthetic
   boxes = synthetic.load_windows('test').boxes[:12]
-  results = [evaluate.evaluate_batches(evaluate.window_batches(boxes, b), _noisy_cv,
+  results = [evaluate.evaluate_batches(windows.window_batches(boxes, b), _noisy_cv,
                                        num_samples=6, nll_samples=8)
              for b in (4, 5)]
   assert results[0]['num_windows'] == results[1]['num_windows'] == 12
   for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse', 'kde_nll'):
     np.testing.assert_allclose(results[0][key], results[1][key], rtol=1e-5, err_msg=key)
   limited = evaluate.evaluate_batches(
-      evaluate.limit_windows(evaluate.window_batches(boxes, 4), 7), _noisy_cv, num_samples=6)
+      windows.limit_windows(windows.window_batches(boxes, 4), 7), _noisy_cv, num_samples=6)
   assert limited['num_windows'] == 7
 
 
@@ -69,13 +69,17 @@ def workdir(tmp_path_factory):
   return make_workdir(tmp_path_factory.mktemp('eval_workdir'))
 
 
-def test_model_evaluation_cli(workdir, tmp_path, capsys):
-  prefix = tmp_path / 'model'
+def test_model_evaluation_cli(workdir, tmp_path, monkeypatch, capsys):
+  monkeypatch.chdir(tmp_path)
+  shipped = sorted(workdir.rglob('*'))
   # Batch 3 and K = 4 with TTST: the shapes test_predict compiles.
   code = evaluate.main(['--checkpoint', str(workdir), '--dataset', 'synthetic', '--split',
                         'test', '--max-windows', '5', '--batch-size', '3', '--num-samples',
-                        '4', '--nll-samples', '5', '--output', str(prefix)])
+                        '4', '--nll-samples', '5'])
   assert code == 0
+  # By default into a results folder of the current directory; the checkpoint stays as it was.
+  assert sorted(workdir.rglob('*')) == shipped
+  prefix = tmp_path / 'results' / f'eval_{workdir.name}_test'
   saved = json.loads(prefix.with_suffix('.json').read_text())
   result = saved['metrics']
   assert result['num_windows'] == 5
@@ -117,7 +121,7 @@ def test_records_and_annotations_agree(tmp_path):
   assert code == 0
   from_records = json.loads(prefix.with_suffix('.json').read_text())['metrics']
   boxes = synthetic.load_windows('test', size=2).boxes
-  direct = evaluate.evaluate_batches(evaluate.window_batches(boxes, 7),
+  direct = evaluate.evaluate_batches(windows.window_batches(boxes, 7),
                                      evaluate.constant_velocity_batch, num_samples=1)
   assert from_records['num_windows'] == direct['num_windows'] == len(boxes)
   for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse'):
@@ -138,17 +142,17 @@ def test_random_subset_scores_exactly_the_drawn_windows(tmp_path, capsys):
   records = json.loads((tmp_path / 'records.json').read_text())
   annotations = json.loads((tmp_path / 'annotations.json').read_text())
   boxes = synthetic.load_windows('test', size=2).boxes
-  chosen = evaluate.random_subset(len(boxes), 9, 3)
+  chosen = windows.random_subset(len(boxes), 9, 3)
   assert records['settings']['subset_records'] == chosen.tolist()
   assert len(set(chosen.tolist())) == 9 and chosen.max() > 9  # random, not the first nine
-  direct = evaluate.evaluate_batches(evaluate.window_batches(boxes[chosen], 5, chosen),
+  direct = evaluate.evaluate_batches(windows.window_batches(boxes[chosen], 5, chosen),
                                      evaluate.constant_velocity_batch, num_samples=1)
   # Without --data-dir the synthetic windows come from the generator at its default size.
   generated = synthetic.load_windows('test').boxes
-  picked = evaluate.random_subset(len(generated), 9, 3)
+  picked = windows.random_subset(len(generated), 9, 3)
   assert annotations['settings']['subset_records'] == picked.tolist()
   direct_generated = evaluate.evaluate_batches(
-      evaluate.window_batches(generated[picked], 5, picked), evaluate.constant_velocity_batch,
+      windows.window_batches(generated[picked], 5, picked), evaluate.constant_velocity_batch,
       num_samples=1)
   for key in ('mse_15', 'mse_45', 'cmse', 'cfmse'):
     np.testing.assert_allclose(records['metrics'][key], direct[key], rtol=1e-5, err_msg=key)

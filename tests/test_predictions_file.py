@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from goalnet_jax import evaluate, export, metrics, predict
+from goalnet_jax.windows import random_subset
 
 import helpers
 
@@ -67,7 +68,7 @@ def take(windows, rows):
 
 
 def test_subset_and_kde_nll_from_enough_samples(synthetic_windows, tmp_path):
-  picked = take(synthetic_windows, evaluate.random_subset(len(synthetic_windows), 5, 0))
+  picked = take(synthetic_windows, random_subset(len(synthetic_windows), 5, 0))
   path = write_file(tmp_path / 'subset.npz', picked, numpy_constant_velocity(picked))
   common = ['--dataset', 'synthetic', '--subset', '5', '--subset-seed', '0']
   assert evaluate.main(['--predictions', str(path), '--output', str(tmp_path / 'file')]
@@ -113,6 +114,10 @@ def _swapped(windows):
     (lambda w, b: (w, b.astype(np.int32), {}), 'boxes: expected float'),
     (lambda w, b: (w, np.where(np.arange(len(b))[:, None, None, None] == 5, np.nan, b), {}),
      'boxes: non-finite values in window 5'),
+    (lambda w, b: (w, np.where((np.arange(len(b)) == 2)[:, None, None, None]
+                               & (np.arange(45) == 7)[None, None, :, None], 1e30, b), {}),
+     'boxes: window 2, future 0, step 7: [1e+30, 1e+30, 1e+30, 1e+30] lies more than an image '
+     'size outside the'),
     (lambda w, b: (w, b, {'ped': None}), 'ped: missing field'),
     (lambda w, b: (w, b, {'video': w.video_ids.astype(object)}), 'video: Object arrays'),
     (lambda w, b: (w, b, {'frame': w.scene_frames.astype(np.float64)}),
@@ -168,3 +173,25 @@ def test_predict_split_writes_what_evaluate_scores(synthetic_windows, tmp_path):
   assert result['num_windows'] == 5
   for key in metrics.TRAJECTORY_METRICS:
     np.testing.assert_allclose(result[key], float(direct[key]), rtol=1e-5, err_msg=key)
+
+
+def test_predict_split_subset_is_what_evaluate_subset_scores(synthetic_windows, tmp_path):
+  workdir = helpers.make_workdir(tmp_path / 'workdir')
+  subset = ['--split', 'test', '--dataset', 'synthetic', '--subset', '4', '--subset-seed', '2']
+  assert predict.main(['--checkpoint', str(workdir), '--output', str(tmp_path / 'subset.npz'),
+                       '--num-samples', str(K), '--batch-size', '3', '--seed', '1']
+                      + subset) == 0
+  # The file's ids are checked against the same draw (a different seed would fail).
+  assert evaluate.main(['--predictions', str(tmp_path / 'subset.npz'), '--output',
+                        str(tmp_path / 'scored')] + subset) == 0
+  records = random_subset(len(synthetic_windows), 4, 2)
+  assert scores(tmp_path / 'scored')['num_windows'] == 4
+  with np.load(tmp_path / 'subset.npz') as got:
+    np.testing.assert_array_equal(got['ped'], synthetic_windows.ped_ids[records])
+    boxes = got['boxes']
+  # Record r keeps its seed track_seeds(1, N)[r], whichever windows are drawn with it.
+  want = predict.Predictor(workdir, num_samples=K)(
+      synthetic_windows.boxes[records, :15],
+      seeds=predict.track_seeds(1, len(synthetic_windows))[records])
+  # Batches of 3 against one of 4: equal up to float32 rounding.
+  np.testing.assert_allclose(boxes, want['boxes'], rtol=1e-6, atol=0)
