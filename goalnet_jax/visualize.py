@@ -290,11 +290,12 @@ def from_checkpoint(checkpoint: str, windows: Sequence[int], out_dir: str | path
   """Predicts and draws the given windows (record indices) of a split (with the step-45 goal
   heatmap under the tracks when ``goal_heatmap``)."""
   from goalnet_jax import evaluate, predict
+  from goalnet_jax.windows import annotation_windows
   predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst, seed=seed)
   name = dataset or predictor.config.data.name
   height, width = predictor.image_size
   if data_root is not None or (name == 'synthetic' and data_dir is None):
-    all_boxes = evaluate.annotation_windows(name, data_root, split)
+    all_boxes = annotation_windows(name, data_root, split)
     bad = [i for i in windows if not 0 <= i < len(all_boxes)]
     if bad:
       raise VisualizeError(f'--windows: {bad[0]} out of range (split has {len(all_boxes)})')
@@ -343,7 +344,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       help='with --checkpoint: the step-45 goal heatmap under the tracks')
   args = parser.parse_args(argv)
   from data_prep import common as data_common
-  from goalnet_jax import checkpoints, evaluate, predict
+  from goalnet_jax import checkpoints, predict, windows
   try:
     if args.checkpoint:
       written = from_checkpoint(args.checkpoint, args.windows, args.out_dir, split=args.split,
@@ -358,7 +359,7 @@ def main(argv: Sequence[str] | None = None) -> int:
       written = from_files(args.input, args.predictions, args.out_dir)
     else:
       raise VisualizeError('pass --checkpoint, or --input and --predictions')
-  except (VisualizeError, predict.PredictInputError, evaluate.EvaluationError,
+  except (VisualizeError, predict.PredictInputError, windows.SplitError,
           checkpoints.CheckpointError, data_common.DatasetError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
