@@ -282,6 +282,22 @@ def test_deterministic_mode_is_one_seed_independent_future(tiny):
     np.testing.assert_array_equal(a[i].boxes, b[i].boxes)
 
 
+def test_stream_from_an_exported_file_matches_the_checkpoint(workdir, tiny, tmp_path):
+  from goalnet_jax import export
+  path = tmp_path / 'tiny.jaxexport'
+  assert export.main(['--checkpoint', str(workdir), '--out', str(path), '--num-samples',
+                      str(K)]) == 0
+  streams = [stream.StreamingPredictor(path, batch_sizes=BATCH_SIZES),
+             stream.StreamingPredictor(tiny, num_samples=K, batch_sizes=BATCH_SIZES)]
+  for frame in range(15):
+    out = [s.update(frame, {i: walker(i, frame) for i in range(3)}) for s in streams]
+  assert sorted(out[0]) == [0, 1, 2]
+  for i in range(3):
+    np.testing.assert_allclose(out[0][i].boxes, out[1][i].boxes, atol=1e-3)
+  with pytest.raises(stream.StreamError, match='exported predictor draws 2 futures'):
+    stream.StreamingPredictor(path, deterministic=True)
+
+
 # --- Command line --------------------------------------------------------------------------
 
 
@@ -377,8 +393,8 @@ def test_cli_input_errors(workdir, demo, tmp_path, capsys, case):
 def test_replay_jaad_test_tracks_equals_predictor(jaad_root):
   """Three pedestrians of a JAAD test video fed frame by frame (appearing at different
   frames, one vanishing) give Predictor's futures on the same windows with the same seeds."""
-  from goalnet_jax import evaluate
-  windows = evaluate.split_windows('jaad', 'test', data_root=str(jaad_root))
+  from goalnet_jax.windows import split_windows
+  windows = split_windows('jaad', 'test', data_root=str(jaad_root))
   peds = ['0_5_14b', '0_5_19b', '0_5_12b']
   track_boxes = {}  # track id -> {frame: box} from the windows
   for i, ped in enumerate(peds):
