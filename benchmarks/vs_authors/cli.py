@@ -1,0 +1,85 @@
+"""``python -m benchmarks.vs_authors``: the command line (also the workers')."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+
+import benchmarks.vs_authors
+from benchmarks.vs_authors import compare, machine
+from benchmarks.vs_authors.inputs import CASES, DEFAULT_OUT, SIDES, BenchmarkError
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+  parser = argparse.ArgumentParser(prog='python -m benchmarks.vs_authors',
+                                   description=benchmarks.vs_authors.__doc__.split('\n\n')[0])
+  parser.add_argument('--authors-repo', type=pathlib.Path,
+                      help="checkout of the authors' GoalNet repository (has model/model.py)")
+  parser.add_argument('--authors-python', default=sys.executable,
+                      help='interpreter with torch for their side (default: this one)')
+  parser.add_argument('--canvas', default='480x288',
+                      help='WxH of a canvas of benchmarks.cases (480x288 = scale 0.25, 128x96, '
+                           '64x64, 96x64) or its scale name (paper, reduced, demo, tiny)')
+  parser.add_argument('--batch', type=int, default=8, help='training batch (default 8)')
+  parser.add_argument('--infer-batch', type=int, default=1,
+                      help='tracks per TTST prediction call (default 1)')
+  parser.add_argument('--rounds', type=int, default=3,
+                      help='rounds; each runs both sides once, the order alternating')
+  parser.add_argument('--steps', type=int, default=3,
+                      help='timed training steps per process (after 1 untimed)')
+  parser.add_argument('--infer-iters', type=int, default=2,
+                      help='timed TTST prediction calls per process (after 1 untimed)')
+  parser.add_argument('--num-samples', type=int, default=20, help='K futures per track')
+  parser.add_argument('--threads', type=int, default=os.cpu_count() or 1,
+                      help='torch.set_num_threads for their side (default: every core)')
+  parser.add_argument('--cases', default=','.join(CASES),
+                      help=f'comma-separated subset of {",".join(CASES)}')
+  parser.add_argument('--out', type=pathlib.Path, default=DEFAULT_OUT,
+                      help='folder for results.json and results.md')
+  parser.add_argument('--worker', choices=SIDES, help=argparse.SUPPRESS)
+  parser.add_argument('--spec', help=argparse.SUPPRESS)
+  args = parser.parse_args(argv)
+  if args.worker:
+    return args
+  args.cases = tuple(c for c in args.cases.split(',') if c)
+  bad = [c for c in args.cases if c not in CASES]
+  if bad or not args.cases:
+    raise BenchmarkError(f'--cases: unknown {bad}, expected some of {list(CASES)}')
+  for name in ('batch', 'infer_batch', 'rounds', 'steps', 'infer_iters', 'threads'):
+    if getattr(args, name) < 1:
+      raise BenchmarkError(f'--{name.replace("_", "-")} must be >= 1')
+  if args.num_samples < 2:
+    raise BenchmarkError('--num-samples must be >= 2 (TTST: 1 soft-argmax goal + k-means)')
+  if args.authors_repo is None:
+    raise BenchmarkError("--authors-repo is required (a checkout of the authors' GoalNet)")
+  if not (args.authors_repo / 'model' / 'model.py').is_file():
+    raise BenchmarkError(f'--authors-repo: no model/model.py under {args.authors_repo}')
+  return args
+
+
+def main(argv: list[str] | None = None) -> int:
+  argv = sys.argv[1:] if argv is None else argv
+  try:
+    args = parse_args(argv)
+    if args.worker:
+      spec = json.loads(args.spec)
+      if args.worker == 'ours':
+        from benchmarks.vs_authors import ours
+        result = ours.ours_worker(spec)
+      else:
+        from benchmarks.vs_authors import theirs
+        result = theirs.theirs_worker(spec)
+      print(json.dumps(result))
+      return 0
+    result = compare.compare(args, machine.worker_env(), argv)
+  except BenchmarkError as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
+  args.out.mkdir(parents=True, exist_ok=True)
+  (args.out / 'results.json').write_text(json.dumps(result, indent=1) + '\n')
+  (args.out / 'results.md').write_text(compare.markdown(result))
+  print(compare.markdown(result), end='')
+  print(f'wrote {args.out / "results.json"} and {args.out / "results.md"}')
+  return 0

@@ -1,0 +1,32 @@
+"""Our side, in a fresh process of this interpreter: both cases through ``benchmarks.cases``."""
+
+from __future__ import annotations
+
+import os
+import platform
+from typing import Any
+
+def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
+  """Both cases through the existing benchmark cases, in this (fresh) process."""
+  from benchmarks import run
+  run.select_cpu_convs(None, (spec['scale_name'],))  # before JAX starts its backend
+  import flax
+  import jax
+  from benchmarks import cases
+  out: dict[str, Any] = {
+      'jax': jax.__version__, 'flax': flax.__version__, 'python': platform.python_version(),
+      'device_kind': jax.devices()[0].device_kind, 'xla_flags': os.environ.get('XLA_FLAGS', '')}
+  if 'train' in spec['cases']:
+    entry = cases.train_case('trajectory', spec['scale_name'], spec['batch'], dtype='float32',
+                             iters=spec['steps'])
+    out['train'] = {key: entry[key] for key in ('times_s', 'median_s', 'cpu_s', 'compile_s',
+                                                'samples_per_s', 'gflops')}
+  if 'ttst' in spec['cases']:
+    entry = cases.inference_case('trajectory', spec['scale_name'], spec['infer_batch'],
+                                 dtype='float32', iters=spec['infer_iters'], ttst=True,
+                                 num_samples=spec['num_samples'])
+    out['ttst'] = {key: entry[key] for key in ('times_s', 'median_s', 'cpu_s', 'compile_s',
+                                               's_per_trajectory')}
+    out['ttst']['cpu_s_per_trajectory'] = entry['cpu_s'] / spec['infer_batch']
+    out['ttst']['rel_threshold'] = entry['rel_threshold']
+  return out
