@@ -1,4 +1,5 @@
-"""The record of a run: its sections, each guarded, written as JSON and Markdown after every step."""
+"""The record of a run: its sections, each guarded, written as JSON and Markdown after every
+step."""
 
 from __future__ import annotations
 

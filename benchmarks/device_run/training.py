@@ -1,4 +1,5 @@
-"""The ``training`` section: the best recipe trained in whole validation periods for ``--minutes``."""
+"""The ``training`` section: the best recipe trained in whole validation periods for
+``--minutes``."""
 
 from __future__ import annotations
 
