@@ -28,6 +28,7 @@ import json
 import os
 import pathlib
 import statistics
+import subprocess
 import sys
 import time
 from typing import Any, Callable
@@ -146,30 +147,40 @@ def benchmark(case_names: list[str], backend: str, rounds: int, iters: int) -> d
   }
 
 
-def train_steps(backend: str, rounds: int, iters: int) -> list[dict[str, Any]]:
-  """Samples/s of the 1/16 batch-8 trajectory train step: float32, bf16 on XLA, bf16 native."""
+def train_worker(dtype: str, iters: int) -> dict[str, Any]:
+  """One train-step measurement in this process (``GOALNET_NATIVE_CONV`` set by the parent)."""
   from benchmarks import cases
+  from goalnet_jax import layers
+  measured = cases.train_case('trajectory', 'reduced', 8, dtype=dtype, iters=iters)
+  measured['native_convolutions'] = isinstance(layers.conv(8, 3, dtype=dtype),
+                                               layers.NativeConv)
+  return measured
+
+
+def train_steps(backend: str, rounds: int, iters: int) -> list[dict[str, Any]]:
+  """Samples/s of the 1/16 batch-8 trajectory train step: float32, bf16 on XLA, bf16 native.
+
+  Each measurement runs in a fresh process: the train step is jitted and cached per model, so
+  one process would reuse the first trace whatever the convolution backend.
+  """
   settings = [('float32', 'xla'), ('bfloat16', 'xla'), ('bfloat16', backend)]
   runs: dict[tuple[str, str], list[dict[str, Any]]] = {s: [] for s in settings}
-  previous = os.environ.get(native_conv.BACKEND_ENV)
-  try:
-    for r in range(rounds):
-      for dtype, convs in (settings if r % 2 == 0 else settings[::-1]):
-        os.environ[native_conv.BACKEND_ENV] = convs  # read when the model is traced
-        runs[dtype, convs].append(cases.train_case('trajectory', 'reduced', 8, dtype=dtype,
-                                                   iters=iters))
-        print(f'train step {dtype} ({convs}) round {r + 1}/{rounds} done', file=sys.stderr,
-              flush=True)
-  finally:
-    if previous is None:
-      os.environ.pop(native_conv.BACKEND_ENV, None)
-    else:
-      os.environ[native_conv.BACKEND_ENV] = previous
+  for r in range(rounds):
+    for dtype, convs in (settings if r % 2 == 0 else settings[::-1]):
+      env = dict(os.environ, **{native_conv.BACKEND_ENV: convs})
+      out = subprocess.run([sys.executable, '-m', 'benchmarks.native_conv', '--train-worker',
+                            dtype, '--iters', str(iters)],
+                           env=env, check=True, capture_output=True, text=True)
+      runs[dtype, convs].append(json.loads(out.stdout.strip().splitlines()[-1]))
+      print(f'train step {dtype} ({convs}) round {r + 1}/{rounds} done', file=sys.stderr,
+            flush=True)
   rows = []
   for (dtype, convs), measured in runs.items():
     rates = [m['samples_per_s'] for m in measured]
-    rows.append({'dtype': dtype, 'convolutions': convs, 'samples_per_s': statistics.median(rates),
-                 'round_samples_per_s': rates, 'compile_s': [m['compile_s'] for m in measured],
+    rows.append({'dtype': dtype, 'convolutions': convs,
+                 'native_convolutions': measured[0]['native_convolutions'],
+                 'samples_per_s': statistics.median(rates), 'round_samples_per_s': rates,
+                 'compile_s': [m['compile_s'] for m in measured],
                  'gflops_per_s': statistics.median(m['gflops_per_s'] for m in measured)})
   return rows
 
@@ -220,7 +231,9 @@ def _train_markdown(rows: list[dict[str, Any]] | None) -> str:
   if not rows:
     return ''
   base = rows[0]['samples_per_s']
-  table_rows = [[row['dtype'], row['convolutions'],
+  table_rows = [[row['dtype'], row['convolutions'] + ('' if row['native_convolutions'] or
+                                                     row['dtype'] == 'float32'
+                                                     else ' (not routed)'),
                  '{:.3g} ({:.3g}–{:.3g})'.format(row['samples_per_s'],
                                                 min(row['round_samples_per_s']),
                                                 max(row['round_samples_per_s'])),
@@ -245,7 +258,11 @@ def main(argv: list[str] | None = None) -> int:
                       help='also time the 1/16 batch-8 trajectory train step (float32, bf16 XLA, '
                       'bf16 native)')
   parser.add_argument('--out', default=str(DEFAULT_OUT))
+  parser.add_argument('--train-worker', choices=('float32', 'bfloat16'), help=argparse.SUPPRESS)
   args = parser.parse_args(argv)
+  if args.train_worker:
+    print(json.dumps(train_worker(args.train_worker, args.iters)))
+    return 0
   cases = [c.strip() for c in args.cases.split(',') if c.strip()]
   bad = [c for c in cases if c not in CASES]
   if bad or args.rounds < 1 or args.iters < 1:

@@ -122,7 +122,10 @@ def _build(backend: str) -> pathlib.Path:
   compiler = _compiler()
   include = jax.ffi.include_dir()
   flags = (*COMPILE_FLAGS, *BACKEND_FLAGS[backend])
-  version = subprocess.run([compiler, '--version'], capture_output=True, text=True).stdout
+  try:
+    version = subprocess.run([compiler, '--version'], capture_output=True, text=True).stdout
+  except OSError as error:
+    raise Unavailable(f'cannot run the C++ compiler {compiler}: {error}') from error
   key = hashlib.sha256()
   for part in (SOURCE.read_bytes(), ' '.join(flags).encode(), version.encode(),
                jaxlib.__version__.encode(), ' '.join(sorted(_cpu_flags())).encode()):
@@ -159,7 +162,11 @@ def _load(backend: str) -> None:
   """Build, load and register ``backend``'s FFI targets; raises ``Unavailable``."""
   if backend == 'amx':
     _check_amx_cpu()
-  library = ctypes.CDLL(str(_build(backend)))
+  path = _build(backend)
+  try:
+    library = ctypes.CDLL(str(path))
+  except OSError as error:
+    raise Unavailable(f'cannot load {path}: {error}') from error
   refused = library.goalnet_tile_conv_prepare()
   if refused:
     raise Unavailable(f'Linux refused AMX tile data (arch_prctl: {os.strerror(refused)})')
@@ -184,7 +191,8 @@ def _resolve(requested: str) -> str:
   native = 'amx' if requested == 'auto' else requested
   try:
     _load(native)
-  except Unavailable as reason:
+  except Exception as error:  # noqa: BLE001 -- a missing fast path must never stop the model
+    reason = error if isinstance(error, Unavailable) else f'{type(error).__name__}: {error}'
     log = logger.info if requested == 'auto' else logger.warning
     log('native convolution %r unavailable, using XLA convolutions: %s', native, reason)
     return 'xla'

@@ -11,6 +11,7 @@ round), with the sum of |term| computed as the same convolution of the operands'
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import subprocess
@@ -220,6 +221,14 @@ def test_amx_is_chosen_exactly_where_the_cpu_has_it():
   # Where the CPU has AMX, only a missing compiler or a kernel refusing tile data could stop it.
   expected = 'amx' if has_amx and 'emulated' in NATIVE_BACKENDS else 'xla'
   assert native_conv.resolve_backend('auto') == expected
+
+
+@pytest.mark.skipif('emulated' not in NATIVE_BACKENDS, reason='no C++ compiler here')
+def test_the_amx_build_compiles_everywhere():
+  # Machines without AMX cannot run it, but they can compile it (and load it: nothing runs a
+  # tile instruction before the first call).
+  library = ctypes.CDLL(str(native_conv._build('amx')))
+  assert library.goalnet_tile_conv_uses_amx() == 1
 
 
 def test_unsupported_kernels_are_rejected():
