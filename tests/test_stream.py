@@ -395,28 +395,28 @@ def test_replay_jaad_test_tracks_equals_predictor(jaad_root):
   frames, one vanishing) give Predictor's futures on the same windows with the same seeds."""
   from goalnet_jax.windows import split_windows
   windows = split_windows('jaad', 'test', data_root=str(jaad_root))
-  peds = ['0_5_14b', '0_5_19b', '0_5_12b']
+  peds = ['0_16_71', '0_16_67', '0_16_73']  # all in view from frame 0 to at least 171
   track_boxes = {}  # track id -> {frame: box} from the windows
   for i, ped in enumerate(peds):
-    rows = np.flatnonzero((windows.video_ids == 'video_0005') & (windows.ped_ids == ped))
+    rows = np.flatnonzero((windows.video_ids == 'video_0016') & (windows.ped_ids == ped))
     assert len(rows)
     boxes = {}
     for row in rows:
       for t, box in enumerate(windows.boxes[row]):
         boxes[int(windows.scene_frames[row]) - 14 + t] = box
     track_boxes[i] = boxes
-  starts, ends = {0: 0, 1: 3, 2: 12}, {0: 27, 1: 30, 2: 30}
+  starts, ends = {0: 0, 1: 3, 2: 6}, {0: 20, 1: 22, 2: 22}
   predictor = predict.Predictor(CHECKPOINT, num_samples=4)
   s = stream.StreamingPredictor(predictor, num_samples=4, seed=3, batch_sizes=(4,))
   results, windows_seen = {}, []
-  for frame in range(31):
+  for frame in range(23):
     boxes = {i: tuple(track_boxes[i][frame]) for i in range(len(peds))
              if starts[i] <= frame <= ends[i]}
     for i, future in s.update(frame, boxes).items():
       results[(i, frame)] = future
       windows_seen.append((i, frame))
-  assert sorted({f for _, f in windows_seen}) == list(range(14, 31))
-  assert {len([1 for _, f in windows_seen if f == frame]) for frame in range(14, 31)} == {1, 2, 3}
+  assert sorted({f for _, f in windows_seen}) == list(range(14, 23))
+  assert {len([1 for _, f in windows_seen if f == frame]) for frame in range(14, 23)} == {1, 2, 3}
   obs = np.array([[track_boxes[i][f - 14 + t] for t in range(15)] for i, f in windows_seen],
                  np.float32)
   ids, frames = zip(*windows_seen)
