@@ -137,6 +137,19 @@ def _load(model: Any, num_samples: int | None, deterministic: bool):
   return model, {'num_samples': num_samples, 'ttst': True}
 
 
+def _checked_box(frame: int, track_id: Any, box: Sequence[float]) -> tuple[float, ...]:
+  """``box`` as a tuple of 4 floats; StreamError for a bad track id or box."""
+  if isinstance(track_id, (bool, np.bool_)) or not isinstance(track_id, (int, np.integer)) \
+      or track_id < 0:
+    raise StreamError(f'frame {frame}: track id {track_id!r} is not a non-negative integer')
+  values = np.asarray(box, np.float64)
+  if values.shape != (4,) or not np.isfinite(values).all() or not (
+      values[2] > values[0] and values[3] > values[1]):
+    raise StreamError(f'frame {frame}: track {track_id}: box {values.tolist()} is not a finite '
+                      '(x1, y1, x2, y2) with x2 > x1 and y2 > y1')
+  return tuple(float(v) for v in values)
+
+
 class StreamingPredictor:
   """Futures of every tracked pedestrian, fed one frame at a time (see the module docstring).
 
@@ -186,14 +199,16 @@ class StreamingPredictor:
 
     Raises:
       StreamError: a frame not after the previous one, a track id that is not a non-negative
-        integer, a non-finite or empty box.
+        integer, a non-finite or empty box; the stream is then as it was before the call.
     """
     frame_index = int(frame_index)
     if self._last_frame is not None and frame_index <= self._last_frame:
       raise StreamError(f'frame {frame_index}: after frame {self._last_frame} (frames must '
                         'increase)')
+    checked = {track_id: _checked_box(frame_index, track_id, box)
+               for track_id, box in boxes.items()}
     self._last_frame = frame_index
-    for track_id, box in boxes.items():
+    for track_id, box in checked.items():
       self._add(frame_index, track_id, box)
     self._tracks = {i: t for i, t in self._tracks.items()
                     if frame_index - t.frames[-1] <= self.max_missing_frames}
@@ -205,20 +220,12 @@ class StreamingPredictor:
       return {}
     return self._predict(frame_index, ready)
 
-  def _add(self, frame: int, track_id: Any, box: Sequence[float]) -> None:
-    if isinstance(track_id, (bool, np.bool_)) or not isinstance(track_id, (int, np.integer)) \
-        or track_id < 0:
-      raise StreamError(f'frame {frame}: track id {track_id!r} is not a non-negative integer')
-    box = np.asarray(box, np.float64)
-    if box.shape != (4,) or not np.isfinite(box).all() or not (
-        box[2] > box[0] and box[3] > box[1]):
-      raise StreamError(f'frame {frame}: track {track_id}: box {box.tolist()} is not a finite '
-                        '(x1, y1, x2, y2) with x2 > x1 and y2 > y1')
+  def _add(self, frame: int, track_id: int, box: tuple[float, ...]) -> None:
     track = self._tracks.get(track_id)
     if track is None or frame - track.frames[-1] - 1 > self.max_missing_frames:
       track = self._tracks[track_id] = _Track([], [])
     track.frames.append(frame)
-    track.boxes.append(tuple(box))
+    track.boxes.append(box)
     # Keep one box at or before the first observed step, for the interpolation.
     while len(track.frames) > 1 and tracks.has_window(track.frames[1], frame, self.fps):
       del track.frames[0], track.boxes[0]

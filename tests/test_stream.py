@@ -260,7 +260,9 @@ def test_update_errors(tiny):
   with pytest.raises(stream.StreamError, match='frame 3: after frame 3'):
     s.update(3, {})
   with pytest.raises(stream.StreamError, match='frame 4: track 1: box'):
-    s.update(4, {1: (10, 10, 5, 20)})
+    s.update(4, {0: walker(0, 4), 1: (10, 10, 5, 20)})
+  np.testing.assert_array_equal(s.observed(0), walker(0, np.array([3])))  # nothing taken
+  s.update(4, {0: walker(0, 4)})
   with pytest.raises(stream.StreamError, match="track id 'a'"):
     s.update(5, {'a': (1, 2, 3, 4)})
   with pytest.raises(stream.StreamError, match='num_samples 1'):
