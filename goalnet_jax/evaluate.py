@@ -170,7 +170,7 @@ def window_keys(seed: int, salt: int, index: jax.Array) -> jax.Array:
 def model_batch_fn(predictor, seed: int, decode_chunk: int = 20) -> PredictBatch:
   """``PredictBatch`` of a ``predict.Predictor`` with ``window_keys`` (salt 0: best-of-K draws,
   1: NLL draws). Draws of more than ``decode_chunk`` futures are decoded
-  ``gcd(K, decode_chunk)`` goals per call.
+  ``gcd(K, decode_chunk)`` goals per call (``predict.decode_chunk_of``).
   """
   keys_of = jax.jit(window_keys, static_argnums=(0, 1))
 
@@ -180,9 +180,8 @@ def model_batch_fn(predictor, seed: int, decode_chunk: int = 20) -> PredictBatch
     if predictor.uses_scene and scenes is None:
       raise EvaluationError('the model uses the scene but the batches have none '
                             '(records built without clips?)')
-    chunk = math.gcd(num_samples, decode_chunk) if num_samples > decode_chunk else None
     return predictor(batch['boxes'][:, :OBSERVED_STEPS], scenes, rng=keys,
-                     num_samples=num_samples, ttst=ttst, decode_chunk=chunk)['boxes']
+                     num_samples=num_samples, ttst=ttst, decode_chunk=decode_chunk)['boxes']
 
   return predict_batch
 
@@ -259,14 +258,17 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   parser.add_argument('--nll-samples', type=int, default=2000,
                       help='futures per window for the KDE-NLL (0: skip)')
   parser.add_argument('--decode-chunk', type=int, default=20,
-                      help='most goals per trajectory-decoder call (bounds memory for the '
-                      'NLL draws)')
+                      help=predict.DECODE_CHUNK_HELP.replace('(default: all K at once)',
+                                                             '(default 20: bounds the NLL draws)'))
   parser.add_argument('--batch-size', type=int, default=8)
   parser.add_argument('--max-windows', type=int, help='only the first N windows of the split')
   parser.add_argument('--subset', type=int,
                       help='N windows drawn at random from the split (see --subset-seed)')
   parser.add_argument('--subset-seed', type=int, default=0, help='seed of --subset')
-  parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--seed', type=int, default=0,
+                      help='goal-sampling keys: window r of the split (its record index) is '
+                      'sampled with fold_in(fold_in(key(SEED), 0 best-of-K or 1 NLL draws), r), '
+                      'as visualize --seed; not the track seeds of predict --seed (default 0)')
   parser.add_argument('--output', help='output prefix for .json and .md')
   return parser.parse_args(argv)
 
@@ -321,6 +323,7 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
   if args.subset is not None and args.max_windows is not None:
     raise EvaluationError('pass at most one of --subset and --max-windows')
   predict.check_ttst_threshold(args.ttst_threshold, EvaluationError)
+  predict.check_decode_chunk(args.decode_chunk, EvaluationError)
   config = load_config_file(args.config) if args.config else None
   if args.predictions is not None:
     return score_predictions(args, config)

@@ -1,21 +1,25 @@
-"""Exports a trained trajectory-only GoalNet as one file that jax alone can run.
+"""Exports a trained GoalNet (with or without the scene module) as one file that jax alone runs.
 
 Command line::
 
-  python -m goalnet_jax.export --checkpoint WORKDIR --out goalnet.jaxexport \\
+  python -m goalnet_jax.export --checkpoint WORKDIR --output goalnet.jaxexport \\
       [--num-samples 20] [--no-ttst] [--ttst-threshold T] [--decode-chunk C] \\
       [--platforms cpu cuda tpu]
 
 The whole jitted ``predict.predict_fn`` (distance maps, encoder, goal decoder, TTST or top-k
 sampling, the K trajectory decodes, the bbox module) is serialised with ``jax.export``, the
 weights included as constants and the batch size symbolic, behind the signature
-``(obs_boxes float32[N, 15, 4], seeds uint32[N]) -> {'goals', 'centers', 'boxes'}``; each
-track's key is ``sampling.seed_keys`` of its seed, as in ``predict.Predictor(seeds=...)``.
+``(obs_boxes float32[N, 15, 4], seeds uint32[N]) -> {'goals', 'centers', 'boxes'}`` for a
+trajectory-only model and ``(obs_boxes float32[N, 15, 4], scenes uint8[N, H, W, 3], seeds
+uint32[N])`` for one with the scene module (``model.scene`` 'features': the ConvNeXt-T trunk and
+its head are exported too; or 'rgb'), the scenes being the RGB frames at the last observed step
+on the model's padded (H, W) canvas, as ``predict.scene_canvas`` makes them; each track's key is
+``sampling.seed_keys`` of its seed, as in ``predict.Predictor(seeds=...)``.
 ``goalnet_jax.exported.load`` reads the file (format in its docstring) without flax or the model
 code; ``python -m goalnet_jax.predict --exported FILE`` uses it like a checkpoint.
 
 ``--platforms`` lowers for several backends at once (``cuda`` and ``tpu`` lower on a CPU-only
-machine too); the default is the CPU only. Models that use the scene are not exported.
+machine too); the default is the CPU only.
 """
 
 from __future__ import annotations
@@ -48,33 +52,31 @@ def export_predictor(checkpoint: str, *, num_samples: int = 20, ttst: bool = Tru
     ttst: goals by the test-time sampling trick (else top-k sampling without replacement).
     ttst_threshold: TTST's threshold (None: the checkpoint's dataset setting); recorded in the
       metadata as ``ttst_threshold``.
-    decode_chunk: goals per trajectory-decoder call (divides K; None: all K at once).
+    decode_chunk: at most this many goals per trajectory-decoder call (``predict.decode_chunk_of``:
+      gcd with K; None: all K at once).
     platforms: ``jax.export`` platforms to lower for.
 
   Returns:
     ``(metadata, serialized)`` for ``exported.write``.
 
   Raises:
-    ExportError: a scene model, or bad settings. checkpoints.CheckpointError: no checkpoint.
+    ExportError: bad settings. checkpoints.CheckpointError: no checkpoint.
   """
   if num_samples < 1 or (num_samples == 1 and not ttst):
     raise ExportError(f'--num-samples must be >= 2 without TTST, >= 1 with it, got '
                       f'{num_samples}')
   predict.check_ttst_threshold(ttst_threshold, ExportError)
-  if decode_chunk is not None and (decode_chunk < 1 or num_samples % decode_chunk):
-    raise ExportError(f'--decode-chunk {decode_chunk} must be a positive divisor of '
-                      f'--num-samples {num_samples}')
+  predict.check_decode_chunk(decode_chunk, ExportError)
+  decode_chunk = predict.decode_chunk_of(num_samples, decode_chunk)
   unknown = sorted(set(platforms) - set(PLATFORMS))
   if unknown or not platforms:
     raise ExportError(f'--platforms: {unknown or "none"} not among {list(PLATFORMS)}')
   predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst,
                                 decode_chunk=decode_chunk, ttst_threshold=ttst_threshold)
-  if predictor.uses_scene:
-    raise ExportError(f'{checkpoint}: the model uses the scene (scene='
-                      f'{predictor.model.scene!r}); only trajectory-only models are exported')
   canvas = predictor.canvas()
 
-  def predict_seeded(obs_boxes: jax.Array, seeds: jax.Array) -> dict[str, jax.Array]:
+  def predict_seeded(obs_boxes: jax.Array, scenes: jax.Array | None, seeds: jax.Array
+                     ) -> dict[str, jax.Array]:
     # The weights become constants of the module; behind the barrier XLA compiles them as the
     # arguments they are under Predictor, not folded into the bbox module's matmuls, which
     # moved boxes by one float32 ulp (1.2e-4 px) from the checkpoint's.
@@ -82,19 +84,25 @@ def export_predictor(checkpoint: str, *, num_samples: int = 20, ttst: bool = Tru
     variables, bbox_variables, rel_threshold = jax.lax.optimization_barrier(
         (predictor.variables, predictor.bbox_variables, jnp.float32(predictor.rel_threshold)))
     return predict.predict_fn(predictor.model, variables, bbox_variables,
-                              obs_boxes, None, sampling.seed_keys(seeds),
+                              obs_boxes, scenes, sampling.seed_keys(seeds),
                               num_samples=num_samples, ttst=ttst,
                               rel_threshold=rel_threshold, scale=predictor.scale,
                               canvas=canvas, decode_chunk=decode_chunk)
 
   batch, = jax_export.symbolic_shape('N')
-  lowered = jax_export.export(jax.jit(predict_seeded), platforms=tuple(platforms))(
-      jax.ShapeDtypeStruct((batch, predict.OBSERVED_STEPS, 4), jnp.float32),
-      jax.ShapeDtypeStruct((batch,), jnp.uint32))
+  obs_boxes = jax.ShapeDtypeStruct((batch, predict.OBSERVED_STEPS, 4), jnp.float32)
+  seeds = jax.ShapeDtypeStruct((batch,), jnp.uint32)
+  if predictor.uses_scene:
+    scenes = jax.ShapeDtypeStruct((batch, *canvas, 3), jnp.uint8)
+    function, inputs = predict_seeded, (obs_boxes, scenes, seeds)
+  else:
+    function, inputs = (lambda boxes, keys: predict_seeded(boxes, None, keys)), (obs_boxes, seeds)
+  lowered = jax_export.export(jax.jit(function), platforms=tuple(platforms))(*inputs)
   metadata = {'num_samples': num_samples, 'ttst': ttst,
               'ttst_threshold': predictor.rel_threshold, 'scale': predictor.scale,
               'image_size': list(predictor.image_size), 'canvas': list(canvas),
               'bbox_module': predictor.bbox_variables is not None,
+              'uses_scene': predictor.uses_scene,
               'platforms': list(lowered.platforms), 'dataset': str(predictor.config.data.name),
               'jax_version': jax.__version__}
   return metadata, bytes(lowered.serialize())
@@ -104,12 +112,12 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('--checkpoint', required=True, help='training workdir or checkpoint folder')
-  parser.add_argument('--out', required=True, help='file to write')
+  parser.add_argument('--output', '--out', dest='output', required=True,
+                      help='file to write (--out: the same)')
   parser.add_argument('--num-samples', type=int, default=20, help='K futures per track')
   parser.add_argument('--no-ttst', action='store_true', help='sample goals without TTST')
   parser.add_argument('--ttst-threshold', type=float, help=predict.TTST_THRESHOLD_HELP)
-  parser.add_argument('--decode-chunk', type=int,
-                      help='goals per trajectory-decoder call (divides K; default all K)')
+  parser.add_argument('--decode-chunk', type=int, help=predict.DECODE_CHUNK_HELP)
   parser.add_argument('--platforms', nargs='+', default=['cpu'], metavar='PLATFORM',
                       help=f'jax.export platforms among {", ".join(PLATFORMS)} (default: cpu)')
   args = parser.parse_args(argv)
@@ -122,9 +130,11 @@ def main(argv: Sequence[str] | None = None) -> int:
   except (ExportError, checkpoints.CheckpointError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
-  size = exported.write(args.out, metadata, serialized)
-  print(f'wrote {args.out} ({size / 2**20:.1f} MiB; K={metadata["num_samples"]}, '
-        f'{"TTST" if metadata["ttst"] else "no TTST"}, platforms {",".join(metadata["platforms"])})')
+  size = exported.write(args.output, metadata, serialized)
+  print(f'wrote {args.output} ({size / 2**20:.1f} MiB; K={metadata["num_samples"]}, '
+        f'{"TTST" if metadata["ttst"] else "no TTST"}, inputs '
+        f'{"obs_boxes, scenes, seeds" if metadata["uses_scene"] else "obs_boxes, seeds"}, '
+        f'platforms {",".join(metadata["platforms"])})')
   return 0
 
 

@@ -1,8 +1,9 @@
 """Loads an exported GoalNet predictor with jax alone (no flax, no model code).
 
-``python -m goalnet_jax.export`` serialises the whole jitted prediction of a trajectory-only
-checkpoint (distance maps, encoder, goal decoder, TTST or top-k goal sampling, the K trajectory
-decodes, the bbox module) with ``jax.export``, weights included and the batch size symbolic::
+``python -m goalnet_jax.export`` serialises the whole jitted prediction of a checkpoint
+(distance maps, the scene module when the model has one, encoder, goal decoder, TTST or top-k
+goal sampling, the K trajectory decodes, the bbox module) with ``jax.export``, weights included
+and the batch size symbolic::
 
   import numpy as np
   from goalnet_jax import exported
@@ -13,7 +14,15 @@ decodes, the bbox module) with ``jax.export``, weights included and the batch si
   out['centers']  # (N, K, 45, 2)
   out['boxes']    # (N, K, 45, 4)  [x1, y1, x2, y2]
 
-Track n's futures depend only on its boxes and ``seeds[n]`` (the key is
+A model with the scene module (``uses_scene`` in the metadata) also takes the RGB frame at each
+track's last observed step, on the padded canvas (``predict.scene_canvas`` of the frame)::
+
+  out = predictor(obs_boxes, seeds, scenes=scenes)  # scenes (N, H, W, 3) uint8, (H, W) = canvas
+
+The serialised function takes ``(obs_boxes f32[N, 15, 4], seeds u32[N])``, or
+``(obs_boxes f32[N, 15, 4], scenes u8[N, H, W, 3], seeds u32[N])`` with the scene.
+
+Track n's futures depend only on its boxes (and scene) and ``seeds[n]`` (the key is
 ``jax.random.key(seed, impl='threefry2x32')``), not on the other tracks of the batch.
 
 File format: one line of JSON metadata (UTF-8, ending in ``\\n``; ``head -1 FILE`` shows it)
@@ -30,6 +39,8 @@ followed by the bytes of ``jax.export.Exported.serialize()``. The metadata::
   canvas          [H, W] heatmap canvas (``geometry.padded_size(*image_size, scale)``); any
                   frame size with this canvas gives the same predictions
   bbox_module     whether box sizes come from the bbox module (else the last observed size)
+  uses_scene      whether the function takes scenes (the model's scene module is 'features' or
+                  'rgb'); files written before this field are trajectory-only, and read as such
   platforms       the ``jax.export`` platforms it was lowered for, e.g. ["cpu", "cuda"]
   dataset         the dataset the model was trained on
   jax_version     the jax that exported it
@@ -59,7 +70,7 @@ METADATA_FIELDS = {'format': str, 'format_version': int, 'num_samples': int, 'tt
                    'scale': float, 'image_size': list, 'canvas': list, 'bbox_module': bool,
                    'platforms': list, 'dataset': str, 'jax_version': str}
 # name -> (type, value in files written before the field existed)
-OPTIONAL_METADATA_FIELDS = {'ttst_threshold': (float, 2e-3)}
+OPTIONAL_METADATA_FIELDS = {'ttst_threshold': (float, 2e-3), 'uses_scene': (bool, False)}
 
 
 class ExportedFileError(Exception):
@@ -110,15 +121,23 @@ def _check_metadata(metadata: Any, path: pathlib.Path) -> dict[str, Any]:
   return metadata
 
 
-def _check_signature(exported: jax_export.Exported, path: pathlib.Path) -> None:
-  """The serialised function is (f32[N, 15, 4], u32[N]) -> {'boxes', 'centers', 'goals'}."""
+def _check_signature(exported: jax_export.Exported, metadata: dict[str, Any],
+                     path: pathlib.Path) -> None:
+  """The serialised function is (f32[N, 15, 4], u32[N]) -> {'boxes', 'centers', 'goals'}, with
+  u8[N, H, W, 3] scenes on the metadata's canvas before the seeds when it uses the scene."""
   shapes = [(str(a.dtype), tuple(str(d) for d in a.shape)) for a in exported.in_avals]
   want = [('float32', ('N', str(OBSERVED_STEPS), '4')), ('uint32', ('N',))]
+  expected = 'obs_boxes float32[N, 15, 4], seeds uint32[N]'
+  if metadata['uses_scene']:
+    height, width = metadata['canvas']
+    want.insert(1, ('uint8', ('N', str(height), str(width), '3')))
+    expected = (f'obs_boxes float32[N, 15, 4], scenes uint8[N, {height}, {width}, 3], '
+                'seeds uint32[N]')
   outputs = jax.tree_util.tree_structure({name: 0 for name in OUTPUTS})
   if shapes != want or exported.out_tree != outputs:
     raise ExportedFileError(f'{path}: the serialised function takes {shapes} and returns '
-                            f'{exported.out_tree}, expected (obs_boxes float32[N, 15, 4], seeds '
-                            f'uint32[N]) -> dict of {", ".join(OUTPUTS)}')
+                            f'{exported.out_tree}, expected ({expected}) -> dict of '
+                            f'{", ".join(OUTPUTS)}')
 
 
 def _device(platforms: list[str], path: pathlib.Path) -> jax.Device | None:
@@ -134,13 +153,14 @@ def _device(platforms: list[str], path: pathlib.Path) -> jax.Device | None:
 
 
 class ExportedPredictor:
-  """A deserialised predictor: ``predictor(obs_boxes, seeds)`` -> dict of numpy arrays.
+  """A deserialised predictor: ``predictor(obs_boxes, seeds[, scenes=...])`` -> dict of numpy
+  arrays.
 
   Attributes:
     metadata: the file's metadata (see the module docstring).
     exported: the ``jax.export.Exported``, to call inside one's own ``jax.jit``.
     num_samples: K. ttst: goal sampling by TTST. rel_threshold: TTST's threshold.
-    scale: resize factor s.
+    scale: resize factor s. uses_scene: whether calls take scenes.
     image_size: (height, width) of the training frames. canvas: (H, W) heatmap canvas.
   """
 
@@ -152,18 +172,21 @@ class ExportedPredictor:
     self.ttst = bool(metadata['ttst'])
     self.rel_threshold = float(metadata['ttst_threshold'])
     self.scale = float(metadata['scale'])
+    self.uses_scene = bool(metadata['uses_scene'])
     self.image_size = tuple(int(v) for v in metadata['image_size'])
     self.canvas = tuple(int(v) for v in metadata['canvas'])
     self._device = device
     # One compilation per batch size, cached like any jitted function.
     self._call = jax.jit(exported.call)
 
-  def __call__(self, obs_boxes: Any, seeds: Any) -> dict[str, np.ndarray]:
+  def __call__(self, obs_boxes: Any, seeds: Any, scenes: Any = None) -> dict[str, np.ndarray]:
     """K futures per track.
 
     Args:
       obs_boxes: (N, 15, 4) observed boxes ``[x1, y1, x2, y2]``, original pixels.
       seeds: (N,) integers in [0, 2**32), one per track.
+      scenes: with ``uses_scene`` (else None): (N, H, W, 3) uint8 RGB frames at the last
+        observed step, resized and zero-padded onto the (H, W) canvas (``predict.scene_canvas``).
 
     Returns:
       ``goals`` (N, K, 2), ``centers`` (N, K, 45, 2), ``boxes`` (N, K, 45, 4), float32
@@ -182,10 +205,24 @@ class ExportedPredictor:
     if not np.issubdtype(seeds.dtype, np.integer) or seeds.min() < 0 or seeds.max() >= 2**32:
       raise ValueError(f'seeds: expected integers in [0, 2**32), got {seeds.dtype} in '
                        f'[{seeds.min()}, {seeds.max()}]')
-    inputs = (obs_boxes, seeds.astype(np.uint32))
+    inputs = (obs_boxes, *self._scenes(scenes, len(obs_boxes)), seeds.astype(np.uint32))
     if self._device is not None:
       inputs = jax.device_put(inputs, self._device)
     return {k: np.asarray(v) for k, v in self._call(*inputs).items()}
+
+  def _scenes(self, scenes: Any, n: int) -> tuple[np.ndarray, ...]:
+    """The scenes argument of the serialised function: (scenes,) or () without the scene."""
+    if not self.uses_scene:
+      if scenes is not None:
+        raise ValueError('scenes: this predictor is trajectory-only and takes none')
+      return ()
+    if scenes is None:
+      raise ValueError('scenes: this predictor uses the scene; pass (N, H, W, 3) uint8 frames')
+    scenes = np.asarray(scenes)
+    if scenes.shape != (n, *self.canvas, 3) or scenes.dtype != np.uint8:
+      raise ValueError(f'scenes: expected uint8 of shape ({n}, {self.canvas[0]}, '
+                       f'{self.canvas[1]}, 3), got {scenes.dtype} of shape {scenes.shape}')
+    return (scenes,)
 
 
 def load(path: str | pathlib.Path) -> ExportedPredictor:
@@ -216,5 +253,5 @@ def load(path: str | pathlib.Path) -> ExportedPredictor:
     raise ExportedFileError(f'{path}: cannot deserialise the function (exported with jax '
                             f'{metadata["jax_version"]}, this is jax {jax.__version__}): '
                             f'{message}') from None
-  _check_signature(exported, path)
+  _check_signature(exported, metadata, path)
   return ExportedPredictor(metadata, exported, _device(list(exported.platforms), path))

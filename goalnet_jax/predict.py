@@ -239,7 +239,8 @@ class Predictor:
     ``rng``: one key (split into one per track) or (N,) keys; ``seeds``: (N,) uint32, one per
     track, made into keys by ``sampling.seed_keys`` as an exported predictor does; without
     either, every call draws a fresh key from the predictor's own sequence. ``num_samples``,
-    ``ttst`` and ``decode_chunk`` override the predictor's settings for this call.
+    ``ttst`` and ``decode_chunk`` override the predictor's settings for this call
+    (``decode_chunk``: at most this many goals per decoder call, ``decode_chunk_of``).
     """
     n = len(obs_boxes)
     if seeds is not None:
@@ -250,13 +251,15 @@ class Predictor:
       self._rng, rng = jax.random.split(self._rng)
     keys = rng if rng.shape == (n,) else jax.random.split(rng, n)
     self._check_inputs(obs_boxes, scenes, image_size)
+    num_samples = num_samples or self.num_samples
     out = predict_fn(self.model, self.variables, self.bbox_variables, jnp.asarray(obs_boxes),
                      None if not self.uses_scene else jnp.asarray(scenes), keys,
-                     num_samples=num_samples or self.num_samples,
+                     num_samples=num_samples,
                      ttst=self.ttst if ttst is None else ttst,
                      rel_threshold=self.rel_threshold, scale=self.scale,
                      canvas=self.canvas(image_size),
-                     decode_chunk=decode_chunk or self.decode_chunk)
+                     decode_chunk=decode_chunk_of(num_samples,
+                                                  decode_chunk or self.decode_chunk))
     return jax.tree_util.tree_map(np.asarray, out)
 
   def goal_heatmap(self, obs_boxes: np.ndarray, scenes: np.ndarray | None = None, *,
@@ -286,10 +289,8 @@ class ExportedPredictor:
 
   Attributes:
     function: the ``exported.ExportedPredictor``.
-    scale, image_size, num_samples, ttst, rel_threshold: as stored in the file.
+    scale, image_size, num_samples, ttst, rel_threshold, uses_scene: as stored in the file.
   """
-
-  uses_scene = False
 
   def __init__(self, path: str | pathlib.Path):
     from goalnet_jax import exported
@@ -302,6 +303,7 @@ class ExportedPredictor:
     self.num_samples = self.function.num_samples
     self.ttst = self.function.ttst
     self.rel_threshold = self.function.rel_threshold
+    self.uses_scene = self.function.uses_scene
 
   def canvas(self, image_size: Sequence[int] | None = None) -> tuple[int, int]:
     """The exported canvas; frames of ``image_size`` must resize onto it."""
@@ -314,13 +316,13 @@ class ExportedPredictor:
           f'{self.function.canvas[1]} (frames of {self.image_size[0]}x{self.image_size[1]})')
     return canvas
 
-  def __call__(self, obs_boxes: np.ndarray, scenes: None = None, *,
+  def __call__(self, obs_boxes: np.ndarray, scenes: np.ndarray | None = None, *,
                image_size: Sequence[int] | None = None, seeds: np.ndarray
                ) -> dict[str, np.ndarray]:
-    """Predictions for (N, 15, 4) observed boxes with (N,) uint32 ``seeds`` (see ``Predictor``)."""
-    del scenes  # trajectory-only
+    """Predictions for (N, 15, 4) observed boxes, (N, H, W, 3) uint8 canvases (used when the
+    file takes scenes) and (N,) uint32 ``seeds`` (see ``Predictor``)."""
     self.canvas(image_size)
-    return self.function(obs_boxes, seeds)
+    return self.function(obs_boxes, seeds, scenes if self.uses_scene else None)
 
 
 def track_seeds(seed: int, count: int) -> np.ndarray:
@@ -539,10 +541,7 @@ def load_predictor(args: argparse.Namespace) -> Predictor | ExportedPredictor:
   if num_samples < 2:
     raise PredictInputError('--num-samples must be >= 2')
   check_ttst_threshold(args.ttst_threshold, PredictInputError)
-  if args.decode_chunk is not None and (args.decode_chunk < 1
-                                        or num_samples % args.decode_chunk):
-    raise PredictInputError(f'--decode-chunk {args.decode_chunk} must be a positive divisor '
-                            f'of --num-samples {num_samples}')
+  check_decode_chunk(args.decode_chunk, PredictInputError)
   return Predictor(args.checkpoint, num_samples=num_samples, ttst=not args.no_ttst,
                    seed=args.seed, decode_chunk=args.decode_chunk,
                    ttst_threshold=args.ttst_threshold)
@@ -557,6 +556,27 @@ def check_ttst_threshold(value: float | None, error: type[Exception]) -> None:
   """``error`` unless ``value`` (a ``--ttst-threshold``) is None or in [0, 1)."""
   if value is not None and not 0 <= value < 1:
     raise error(f'--ttst-threshold must be in [0, 1), got {value:g}')
+
+
+DECODE_CHUNK_HELP = ('at most this many goals per trajectory-decoder call, to bound memory: '
+                     'gcd(K, CHUNK) goals per call when K > CHUNK (default: all K at once). At '
+                     "the paper's 480x288, K=20 at batch 8 needs ~17 GiB at once, ~3.4 GiB in "
+                     'chunks of 4')
+
+
+def check_decode_chunk(value: int | None, error: type[Exception]) -> None:
+  """``error`` unless ``value`` (a ``--decode-chunk``) is None or positive."""
+  if value is not None and value < 1:
+    raise error(f'--decode-chunk must be >= 1, got {value}')
+
+
+def decode_chunk_of(num_samples: int, decode_chunk: int | None) -> int | None:
+  """The ``predict_fn`` chunk (a divisor of K, or None: all K in one call) of a
+  ``--decode-chunk``: at most ``decode_chunk`` goals per call, gcd(K, decode_chunk) when
+  K > decode_chunk, so any positive value works with any K."""
+  if decode_chunk is None or decode_chunk >= num_samples:
+    return None
+  return math.gcd(num_samples, decode_chunk)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -589,11 +609,10 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--ttst-threshold', type=float, help=TTST_THRESHOLD_HELP)
   parser.add_argument('--batch-size', type=int, default=8)
   parser.add_argument('--seed', type=int, default=0,
-                      help='track i gets seed track_seeds(SEED, N)[i] (see track_seeds)')
-  parser.add_argument('--decode-chunk', type=int,
-                      help='goals per trajectory-decoder call (divides K; default all K). At the '
-                           "paper's 480x288, K=20 at batch 8 needs ~17 GiB at once, ~3.4 GiB "
-                           'in chunks of 4')
+                      help='goal-sampling seeds: track (or window) i of N is sampled with the '
+                      'key of seed track_seeds(SEED, N)[i], as an exported file is called '
+                      '(default 0)')
+  parser.add_argument('--decode-chunk', type=int, help=DECODE_CHUNK_HELP)
   args = parser.parse_args(argv)
   from data_prep import common as data_common
   from goalnet_jax import checkpoints

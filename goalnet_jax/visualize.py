@@ -285,13 +285,18 @@ def _windows_with_scenes(predictor, name: str, split: str, data_dir: str, wanted
 def from_checkpoint(checkpoint: str, windows: Sequence[int], out_dir: str | pathlib.Path, *,
                     split: str = 'test', dataset: str | None = None,
                     data_root: str | None = None, data_dir: str | None = None,
-                    num_samples: int = 20, ttst: bool = True, seed: int = 0,
+                    num_samples: int = 20, ttst: bool = True,
+                    ttst_threshold: float | None = None, seed: int = 0,
                     goal_heatmap: bool = False) -> list[pathlib.Path]:
   """Predicts and draws the given windows (record indices) of a split (with the step-45 goal
-  heatmap under the tracks when ``goal_heatmap``)."""
+  heatmap under the tracks when ``goal_heatmap``). Window r is sampled with
+  ``evaluate.window_keys(seed, 0, r)``, the key of its best-of-K draws in ``evaluate``; TTST's
+  threshold is ``ttst_threshold`` (None: the model's dataset setting)."""
   from goalnet_jax import evaluate, predict
   from goalnet_jax.windows import annotation_windows
-  predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst, seed=seed)
+  predict.check_ttst_threshold(ttst_threshold, VisualizeError)
+  predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst, seed=seed,
+                                ttst_threshold=ttst_threshold)
   name = dataset or predictor.config.data.name
   height, width = predictor.image_size
   if data_root is not None or (name == 'synthetic' and data_dir is None):
@@ -326,6 +331,7 @@ def from_checkpoint(checkpoint: str, windows: Sequence[int], out_dir: str | path
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+  from goalnet_jax import predict
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('--out-dir', required=True)
@@ -337,21 +343,28 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--dataset')
   parser.add_argument('--data-root', help='parse annotations (blank canvas)')
   parser.add_argument('--data-dir', help='TFDS records (scenes when built from clips)')
-  parser.add_argument('--num-samples', type=int, default=20)
-  parser.add_argument('--no-ttst', action='store_true')
-  parser.add_argument('--seed', type=int, default=0)
+  parser.add_argument('--num-samples', type=int, default=20,
+                      help='with --checkpoint: K futures per window')
+  parser.add_argument('--no-ttst', action='store_true',
+                      help='with --checkpoint: sample goals without TTST')
+  parser.add_argument('--ttst-threshold', type=float,
+                      help=f'with --checkpoint: {predict.TTST_THRESHOLD_HELP}')
+  parser.add_argument('--seed', type=int, default=0,
+                      help='with --checkpoint: window r (record index) is sampled with '
+                      'fold_in(fold_in(key(SEED), 0), r), the best-of-K draws of evaluate --seed '
+                      'SEED (default 0)')
   parser.add_argument('--goal-heatmap', action='store_true',
                       help='with --checkpoint: the step-45 goal heatmap under the tracks')
   args = parser.parse_args(argv)
   from data_prep import common as data_common
-  from goalnet_jax import checkpoints, predict, windows
+  from goalnet_jax import checkpoints, windows
   try:
     if args.checkpoint:
       written = from_checkpoint(args.checkpoint, args.windows, args.out_dir, split=args.split,
                                 dataset=args.dataset, data_root=args.data_root,
                                 data_dir=args.data_dir, num_samples=args.num_samples,
-                                ttst=not args.no_ttst, seed=args.seed,
-                                goal_heatmap=args.goal_heatmap)
+                                ttst=not args.no_ttst, ttst_threshold=args.ttst_threshold,
+                                seed=args.seed, goal_heatmap=args.goal_heatmap)
     elif args.goal_heatmap:
       raise VisualizeError('--goal-heatmap: needs --checkpoint (a predictions file has no '
                            'heatmap)')

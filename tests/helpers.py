@@ -37,15 +37,18 @@ def random_variables(module, *args, seed: int = 0) -> dict:
   return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
-def make_workdir(path: pathlib.Path, *, with_bbox: bool = True) -> pathlib.Path:
-  """A training workdir holding a random small trajectory-only model (and bbox module)."""
+def make_workdir(path: pathlib.Path, *, with_bbox: bool = True, scene: str = 'none'
+                 ) -> pathlib.Path:
+  """A training workdir holding a random small model (and bbox module); ``scene`` is its
+  ``model.scene``: 'none' (trajectory-only), 'rgb' or 'features' (ConvNeXt-T trunk + head)."""
   config = ml_collections.ConfigDict({
       'data': {'name': 'jaad', 'scale': TINY_SCALE, 'image_size': list(TINY_IMAGE_SIZE)},
-      'model': {'scene': 'none', 'aspp': False, 'attention': False, 'dtype': 'float32'}})
+      'model': {'scene': scene, 'aspp': False, 'attention': False, 'dtype': 'float32'}})
   checkpoints.save_config(config, path)
   h, w = TINY_CANVAS
+  image = None if scene == 'none' else jnp.zeros((1, h, w, 3))
   variables = random_variables(checkpoints.model_from_config(config), jnp.zeros((1, h, w, 15)),
-                               jnp.zeros((1, h, w, 1)), None)
+                               jnp.zeros((1, h, w, 1)), image)
   items = [(checkpoints.BEST_DIR, variables)]
   if with_bbox:
     items.append((checkpoints.BBOX_DIR, random_variables(models.BBoxWH(), jnp.zeros((1, 150)))))

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 
+import cv2
 import numpy as np
 import pytest
 
@@ -34,7 +35,8 @@ def exported_file(workdir, tmp_path_factory) -> pathlib.Path:
 
 
 # Loads the file in a process where flax, orbax, ml_collections and the model code cannot be
-# imported, and saves the predictions for argv[2] (boxes, seeds) to argv[3].
+# imported, and saves the predictions for argv[2] (boxes, seeds and, for a scene model, scenes)
+# to argv[3]; with scenes also those for the scenes in reverse order, as 'reversed_<output>'.
 _FRESH_PROCESS = textwrap.dedent('''
     import sys
 
@@ -50,7 +52,12 @@ _FRESH_PROCESS = textwrap.dedent('''
 
     predictor = exported.load(sys.argv[1])
     with np.load(sys.argv[2]) as inputs:
-      out = predictor(inputs['boxes'], inputs['seeds'])
+      inputs = dict(inputs)
+    out = predictor(inputs['boxes'], inputs['seeds'], scenes=inputs.get('scenes'))
+    if 'scenes' in inputs:
+      reversed_scenes = predictor(inputs['boxes'], inputs['seeds'],
+                                  scenes=inputs['scenes'][::-1].copy())
+      out.update({f'reversed_{k}': v for k, v in reversed_scenes.items()})
     np.savez(sys.argv[3], **out)
     heavy = [m for m in sys.modules if m.split('.')[0] in ('flax', 'orbax', 'ml_collections')
              or m.startswith('goalnet_jax.models')]
@@ -58,29 +65,109 @@ _FRESH_PROCESS = textwrap.dedent('''
 ''')
 
 
+def _predict_in_fresh_process(path: pathlib.Path, tmp_path: pathlib.Path, **inputs: np.ndarray
+                              ) -> dict[str, np.ndarray]:
+  np.savez(tmp_path / 'inputs.npz', **inputs)
+  run = subprocess.run([sys.executable, '-c', _FRESH_PROCESS, str(path),
+                        str(tmp_path / 'inputs.npz'), str(tmp_path / 'out.npz')],
+                       capture_output=True, text=True, timeout=600)
+  assert run.returncode == 0, run.stderr[-3000:]
+  assert run.stdout.strip().splitlines()[-1] == 'clean'
+  with np.load(tmp_path / 'out.npz') as out:
+    return dict(out)
+
+
+def _assert_same_predictions(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> None:
+  # To float32 rounding, not bit for bit: XLA reads the convolution library from XLA_FLAGS
+  # when a process's backend starts, and this one's may have started before a test changed
+  # the variable the child inherits (a centre of ~1,500 px moves by one or two ulps).
+  for key in ('goals', 'centers', 'boxes'):
+    np.testing.assert_allclose(got[key], want[key], rtol=1e-6, atol=1e-4, err_msg=key)
+
+
 def test_loads_without_flax_and_predicts_like_the_checkpoint(workdir, exported_file, tmp_path):
   metadata = json.loads(exported_file.read_bytes().partition(b'\n')[0])
   assert metadata['format'] == exported.FORMAT and metadata['num_samples'] == K
   assert metadata['ttst'] is True and metadata['bbox_module'] is True
+  assert metadata['uses_scene'] is False
   # The workdir's config predates data.ttst_threshold: the authors' JAAD setting.
   assert metadata['ttst_threshold'] == 1e-4
   assert metadata['platforms'] == ['cpu'] and metadata['canvas'] == list(helpers.TINY_CANVAS)
   boxes = walking_tracks(3)
   seeds = np.array([0, 7, 2**32 - 1], np.uint32)
-  np.savez(tmp_path / 'inputs.npz', boxes=boxes, seeds=seeds)
-  run = subprocess.run([sys.executable, '-c', _FRESH_PROCESS, str(exported_file),
-                        str(tmp_path / 'inputs.npz'), str(tmp_path / 'out.npz')],
-                       capture_output=True, text=True, timeout=600)
-  assert run.returncode == 0, run.stderr[-3000:]
-  assert run.stdout.strip().splitlines()[-1] == 'clean'
-  want = predict.Predictor(workdir, num_samples=K)(boxes, seeds=seeds)
-  with np.load(tmp_path / 'out.npz') as got:
-    assert got['goals'].shape == (3, K, 2) and got['boxes'].shape == (3, K, 45, 4)
-    # To float32 rounding, not bit for bit: XLA reads the convolution library from XLA_FLAGS
-    # when a process's backend starts, and this one's may have started before a test changed
-    # the variable the child inherits (a centre of ~1,500 px moves by one or two ulps).
+  got = _predict_in_fresh_process(exported_file, tmp_path, boxes=boxes, seeds=seeds)
+  assert got['goals'].shape == (3, K, 2) and got['boxes'].shape == (3, K, 45, 4)
+  _assert_same_predictions(got, predict.Predictor(workdir, num_samples=K)(boxes, seeds=seeds))
+
+
+def _write_frames(folder: pathlib.Path, count: int) -> list[str]:
+  """``count`` PNG frames of the tiny model's image size, 12x16 blocks of random colours."""
+  rng = np.random.default_rng(1)
+  names = []
+  for i in range(count):
+    blocks = rng.integers(0, 256, (12, 16, 3), dtype=np.uint8)
+    frame = cv2.resize(blocks, helpers.TINY_IMAGE_SIZE[::-1], interpolation=cv2.INTER_NEAREST)
+    names.append(f'frame_{i}.png')
+    cv2.imwrite(str(folder / names[-1]), frame)
+  return names
+
+
+def test_scene_model_exports_with_scenes_as_an_input(tmp_path_factory, tmp_path, capsys):
+  # 'rgb' (the normalised frame as encoder channels): the scene path of 'features' without the
+  # ConvNeXt-T trunk, whose compilation would take minutes on a small CPU.
+  workdir = helpers.make_workdir(tmp_path_factory.mktemp('rgb_workdir'), scene='rgb')
+  path = tmp_path / 'rgb.jaxexport'
+  assert export.main(['--checkpoint', str(workdir), '--output', str(path), '--num-samples',
+                      str(K)]) == 0
+  assert 'inputs obs_boxes, scenes, seeds' in capsys.readouterr().out
+  metadata = json.loads(path.read_bytes().partition(b'\n')[0])
+  assert metadata['uses_scene'] is True and metadata['canvas'] == list(helpers.TINY_CANVAS)
+  loaded = exported.load(path)
+  h, w = helpers.TINY_CANVAS
+  assert [(str(a.dtype), str(a.shape)) for a in loaded.exported.in_avals] == [
+      ('float32', '(N, 15, 4)'), ('uint8', f'(N, {h}, {w}, 3)'), ('uint32', '(N,)')]
+  boxes, seeds = walking_tracks(3), predict.track_seeds(3, 3)
+  with pytest.raises(ValueError, match='uses the scene'):
+    loaded(boxes, seeds)
+  with pytest.raises(ValueError, match=rf'scenes: expected uint8 of shape \(3, {h}, {w}, 3\)'):
+    loaded(boxes, seeds, scenes=np.zeros((3, h, w, 3), np.float32))
+
+  # predict --input with scene paths: the checkpoint's and the export's files are the same.
+  frames = _write_frames(tmp_path, 3)
+  tracks = tmp_path / 'tracks.json'
+  tracks.write_text(json.dumps({'image_size': list(helpers.TINY_IMAGE_SIZE), 'tracks': [
+      {'id': i, 'boxes': b.tolist(), 'scene': frames[i]} for i, b in enumerate(boxes)]}))
+  outputs = {}
+  for flag, model in (('--checkpoint', workdir), ('--exported', path)):
+    out = tmp_path / f'{flag[2:]}.json'
+    assert predict.main([flag, str(model), '--input', str(tracks), '--output', str(out),
+                         '--num-samples', str(K), '--batch-size', '3', '--seed', '3']) == 0
+    outputs[flag] = json.loads(out.read_text())['predictions']
+  for want, got in zip(outputs['--checkpoint'], outputs['--exported']):
     for key in ('goals', 'centers', 'boxes'):
       np.testing.assert_allclose(got[key], want[key], rtol=1e-6, atol=1e-4, err_msg=key)
+
+  # Without flax or the model code, from the canvases predict makes of the frames.
+  scenes = np.stack([predict.scene_canvas(cv2.cvtColor(cv2.imread(str(tmp_path / f)),
+                                                       cv2.COLOR_BGR2RGB),
+                                          helpers.TINY_SCALE, helpers.TINY_CANVAS)
+                     for f in frames])
+  got = _predict_in_fresh_process(path, tmp_path, boxes=boxes, scenes=scenes, seeds=seeds)
+  want = {key: np.array([p[key] for p in outputs['--checkpoint']], np.float32)
+          for key in ('goals', 'centers', 'boxes')}
+  _assert_same_predictions(got, want)
+  # The scene is an input that counts: tracks 0 and 2 swap frames and move; track 1 keeps its own.
+  reversed_scenes = {k[len('reversed_'):]: v for k, v in got.items() if k.startswith('reversed_')}
+  assert np.abs(reversed_scenes['boxes'][[0, 2]] - got['boxes'][[0, 2]]).max() > 1.0
+  _assert_same_predictions({k: v[1:2] for k, v in reversed_scenes.items()},
+                           {k: v[1:2] for k, v in got.items()})
+
+  # A track without its frame is a one-line error of the CLI, as with the checkpoint.
+  tracks.write_text(json.dumps({'image_size': list(helpers.TINY_IMAGE_SIZE),
+                                'tracks': [{'boxes': boxes[0].tolist()}]}))
+  assert predict.main(['--exported', str(path), '--input', str(tracks), '--output',
+                       str(tmp_path / 'o.json')]) == 2
+  assert 'tracks[0].scene: missing field' in capsys.readouterr().err
 
 
 @pytest.mark.slow
@@ -142,10 +229,11 @@ def test_several_platforms_lower_on_a_cpu_machine(workdir, tmp_path):
   loaded = exported.load(path)
   assert loaded.num_samples == K and tuple(loaded.exported.platforms) == ('cpu', 'cuda', 'tpu')
   assert loaded.rel_threshold == 2e-3
-  # Files written before the field existed sampled at 0.002 and say so when loaded.
-  del metadata['ttst_threshold']
+  # Files written before these fields existed sampled at 0.002 and took no scenes.
+  del metadata['ttst_threshold'], metadata['uses_scene']
   exported.write(path, metadata, serialized)
-  assert exported.load(path).rel_threshold == 2e-3
+  old = exported.load(path)
+  assert old.rel_threshold == 2e-3 and old.uses_scene is False
 
 
 def _error(path: pathlib.Path) -> str:
@@ -169,6 +257,8 @@ def test_bad_files_and_inputs_give_one_line_errors(exported_file, tmp_path, caps
       'field': (json.dumps({**metadata, 'num_samples': 'four'}).encode() + b'\n' + body,
                 'metadata num_samples: expected int'),
       'truncated': (data[:len(header) + 1 + 1000], 'cannot deserialise'),
+      'signature': (json.dumps({**metadata, 'uses_scene': True}).encode() + b'\n' + body,
+                    'scenes uint8[N, 64, 96, 3], seeds uint32[N]) -> dict'),
   }
   for name, (content, message) in cases.items():
     path = tmp_path / f'{name}.jaxexport'
@@ -181,6 +271,9 @@ def test_bad_files_and_inputs_give_one_line_errors(exported_file, tmp_path, caps
     predictor(walking_tracks(2), np.zeros(3, np.uint32))
   with pytest.raises(ValueError, match=r'seeds: expected integers in \[0, 2\*\*32\)'):
     predictor(walking_tracks(2), np.array([-1, 0]))
+  with pytest.raises(ValueError, match='trajectory-only and takes none'):
+    predictor(walking_tracks(2), np.zeros(2, np.uint32),
+              scenes=np.zeros((2, *helpers.TINY_CANVAS, 3), np.uint8))
   # The CLI: settings fixed at export, and a frame size of another canvas.
   tracks = tmp_path / 'tracks.json'
   tracks.write_text(json.dumps({'image_size': [720, 1280],
