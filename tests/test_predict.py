@@ -182,8 +182,8 @@ def test_scene_required_and_cli_error_exit(workdir, tmp_path, capsys):
                        '--output', str(tmp_path / 'o.json')])
   assert code == 2
   code = predict.main(['--checkpoint', str(workdir), '--input', str(bad), '--output',
-                       str(tmp_path / 'o.json'), '--num-samples', '4', '--decode-chunk', '3'])
-  assert code == 2 and '--decode-chunk 3 must be a positive divisor' in capsys.readouterr().err
+                       str(tmp_path / 'o.json'), '--num-samples', '4', '--decode-chunk', '0'])
+  assert code == 2 and '--decode-chunk must be >= 1, got 0' in capsys.readouterr().err
 
 
 def test_scene_canvas_pads_bottom_right():
