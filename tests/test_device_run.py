@@ -18,7 +18,7 @@ from benchmarks.device_run import results as run_results
 from benchmarks.device_run import training as run_training
 from tests.conftest import REPO_ROOT, require_shared
 
-SECTIONS = ('environment', 'speed', 'data', 'training', 'test', 'epoch')
+SECTIONS = ('environment', 'speed', 'stream', 'data', 'training', 'test', 'epoch')
 
 
 def _device_run(*args: str) -> dict:
@@ -54,9 +54,17 @@ def test_every_section_ran(quick_run):
   assert plan.QUICK_XLA_FLAG in env['xla_flags']
   for section in sections.values():
     _finite_positive(section, 'process_peak_rss_bytes')
-  for heading in ('## Environment', '## Speed', '## Training segment', '## Test split',
+  for heading in ('## Environment', '## Speed', '## Streaming latency', '## Training segment',
+                  '## Test split',
                   '## Epoch time', '## Peak memory'):
     assert heading in text
+
+
+def test_stream_latency_case(quick_run):
+  _, results, _, _ = quick_run
+  (case,) = results['sections']['stream']['cases']
+  assert case['mode'] == 'deterministic' and case['tracks'] == 1 and case['num_samples'] == 1
+  _finite_positive(case, 'frame_ms', 'first_frame_s')
 
 
 def test_speed_cases(quick_run):

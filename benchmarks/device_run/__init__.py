@@ -14,6 +14,9 @@ every speed case and every training chunk, so a run stopped by a time limit keep
   module, the full model (frozen trunk) and the cached-trunk path, batches 8 and 32, float32 and
   bfloat16 (``benchmarks.cases.train_case``); TTST latency (batch 1) and throughput (batch 64)
   per trajectory (``cases.inference_case``). A case that fails (out of memory) keeps its error.
+* ``stream``: per-frame latency of ``goalnet_jax.stream.StreamingPredictor`` with the shipped
+  JAAD model, 1, 8 and 32 active tracks, one deterministic future and K = 20 with TTST
+  (``benchmarks.stream_latency``).
 * ``data``: the JAAD annotations (``--jaad-root``: the .tar.xz or an unpacked folder; default
   ``data/jaad_annotations.tar.xz`` of ``../shared`` or ``$GOALNET_SHARED``) unpacked to DIR/jaad
   and built into trajectory records in DIR/tfds.

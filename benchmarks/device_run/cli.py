@@ -100,6 +100,8 @@ def run_sections(args: argparse.Namespace, argv: list[str]) -> int:
   record.section('environment', environment.environment)
   if 'speed' in args.sections:
     record.section('speed', lambda s: speed.speed(s, plan, 60 * args.speed_minutes, record))
+  if 'stream' in args.sections:
+    record.section('stream', lambda s: speed.stream(s, plan))
   prepared = {'status': 'skipped'}
   if {'training', 'test'} & set(args.sections):
     prepared = record.section('data', lambda s: data.prepare_data(s, args.jaad_root, out, plan))

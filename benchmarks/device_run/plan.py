@@ -16,7 +16,7 @@ AUTHORS_EPOCH_HOURS = 5.8  # SPEC §5: one RTX 2080 Ti, batch 1, features recomp
 AUTHORS_EPOCH_SAMPLES = 65_648  # the augmented samples of the authors' first epoch (SPEC §5)
 RECIPE = 'configs/jaad_cpu.py'
 TEST_SEED = 0
-SECTIONS = ('speed', 'training', 'test')
+SECTIONS = ('speed', 'stream', 'training', 'test')
 RESULTS_NAME = 'device_run'
 QUICK_XLA_FLAG = '--xla_backend_optimization_level=0'
 
@@ -73,17 +73,22 @@ class Plan:
   score_windows: int  # seeded validation windows scored best of 20 with TTST
   eval_batch_size: int  # validation and test batches; TTST of 8 at 480x288 needs ~17 GiB
   test_windows: int
+  stream_tracks: tuple[int, ...]  # active tracks of the streaming latency cases
+  stream_modes: tuple[str, ...]  # keys of benchmarks.stream_latency.MODES
+  stream_frames: int  # frames timed per streaming case
 
 
 FULL = Plan(speed_scale='paper', speed_cases=SPEED_CASES, train_iters=5, predict_iters=3,
             matmul_n=4096, speed_minutes=3.0, data_scale=0.25, videos_per_split=None,
             minutes=3.0, eval_every=500, log_every=20, val_windows=1000, score_windows=300,
-            eval_batch_size=8, test_windows=500)
+            eval_batch_size=8, test_windows=500, stream_tracks=(1, 8, 32),
+            stream_modes=('deterministic', 'k20'), stream_frames=5)
 # --quick's time is compile time: one speed case (the training segment compiles a train step).
 QUICK = Plan(speed_scale='tiny', speed_cases=(SpeedCase('predict', 'trajectory', 1, 'float32'),),
              train_iters=1, predict_iters=1, matmul_n=256, speed_minutes=1.0,
              data_scale=cases.SCALES['tiny'], videos_per_split=2, minutes=0.5, eval_every=2,
-             log_every=1, val_windows=8, score_windows=4, eval_batch_size=4, test_windows=4)
+             log_every=1, val_windows=8, score_windows=4, eval_batch_size=4, test_windows=4,
+             stream_tracks=(1,), stream_modes=('deterministic',), stream_frames=1)
 
 
 

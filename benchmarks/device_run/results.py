@@ -103,6 +103,10 @@ def markdown(results: dict[str, Any]) -> str:
         f"`{env['xla_flags'] or '-'}`, default matmul precision "
         f"{env['default_matmul_precision'] or 'default'}.\n")
   parts.append(_speed_markdown(sections.get('speed')))
+  stream = sections.get('stream', {})
+  if stream.get('status') == 'ok':
+    from benchmarks import stream_latency
+    parts.append('\n## Streaming latency\n\n' + stream_latency.markdown(stream))
   parts.append(_training_markdown(sections.get('training')))
   test = sections.get('test', {})
   if test.get('status') == 'ok':

@@ -12,6 +12,14 @@ from benchmarks import cases, report, timing
 from benchmarks.device_run.plan import Plan, SpeedCase, epoch_hours
 from benchmarks.device_run.results import Run, error_text
 
+def stream(section: dict[str, Any], plan: Plan) -> None:
+  """Per-frame latency of the streaming predictor with the shipped JAAD model
+  (``benchmarks.stream_latency``) for the plan's track counts and modes."""
+  from benchmarks import stream_latency
+  section.update(stream_latency.run(track_counts=plan.stream_tracks, modes=plan.stream_modes,
+                                    frames=plan.stream_frames))
+
+
 def speed(section: dict[str, Any], plan: Plan, budget_s: float, run: Run) -> None:
   """The speed cases of ``plan`` started while ``budget_s`` lasts (the last one may overrun)."""
   start = time.perf_counter()
