@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from data_prep import demo_video
+from goalnet_jax import stream_demo
 from goalnet_jax import predict, stream, tracks
 
 import helpers
@@ -306,7 +306,7 @@ def test_stream_from_an_exported_file_matches_the_checkpoint(workdir, tiny, tmp_
 @pytest.fixture(scope='module')
 def demo(tmp_path_factory) -> tuple[pathlib.Path, pathlib.Path]:
   """A 30-frame 192x108 synthetic video and its tracks."""
-  return demo_video.write_demo(tmp_path_factory.mktemp('demo'), num_frames=30, scale=0.1)
+  return stream_demo.write_demo(tmp_path_factory.mktemp('demo'), num_frames=30, scale=0.1)
 
 
 def run_cli(workdir, tmp_path, tracks_path, *extra, video=None) -> tuple[int, list, int]:

@@ -7,7 +7,7 @@ every pedestrian's boxes while it is fully in view, in the video's pixels, with 
 fraction of detections dropped the way a real tracker misses some (the stream fills short
 gaps)::
 
-  python -m data_prep.demo_video --out demo [--frames 150] [--scale 0.5] [--seed 0]
+  python -m goalnet_jax.stream_demo --out demo [--frames 150] [--scale 0.5] [--seed 0]
   python -m goalnet_jax.stream --checkpoint checkpoints/jaad_trajectory_only \\
       --tracks demo/tracks.txt --video demo/video.mp4 --out demo/annotated.mp4
 """
