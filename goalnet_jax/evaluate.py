@@ -8,6 +8,9 @@ Command line::
       [--max-windows N | --subset N] [--output PREFIX]
   # The constant-velocity baseline straight from the annotations (no checkpoint, no records):
   python -m goalnet_jax.evaluate --baseline cv --dataset jaad --data-root data/JAAD --split test
+  # A split too slow for one sitting, in blocks scored apart (any machine, any day), then added up:
+  python -m goalnet_jax.evaluate --checkpoint workdir/jaad --shard 0/4   # ... --shard 3/4
+  python -m goalnet_jax.evaluate --merge results/eval_jaad_test_shard*of4.json
   # Predictions of any method, from a file:
   python -m goalnet_jax.evaluate --predictions preds.npz --dataset jaad --data-root data/JAAD \\
       --split test
@@ -29,6 +32,12 @@ baseline; the checkpoint's folder is never written to).
 ``--subset N`` scores N windows drawn at random without replacement (``--subset-seed``; the
 record indices are written to the JSON), for numbers on a representative sample of a split that
 is too slow to score whole; ``--max-windows N`` takes the first N, which come from few videos.
+
+``--shard I/N`` scores block I (from 0) of the selected windows cut into N contiguous blocks,
+and writes ``PREFIX_shardIofN``; ``--merge`` adds the N results up to the result of the whole
+selection, after checking that they are blocks 0..N-1 of one selection scored with the same
+settings. Every window's sampling key comes from its record index, so the merged figures are
+those of one run over the whole selection (to float rounding of the sums).
 
 ``--dataset synthetic`` without ``--data-dir`` scores the windows of ``data_prep.synthetic``'s
 generator (default size and seed).
@@ -54,6 +63,7 @@ import json
 import math
 import os
 import pathlib
+import re
 import sys
 from typing import Any, Callable, Iterable, Sequence
 
@@ -208,14 +218,18 @@ def markdown_table(name: str, result: dict[str, float]) -> str:
 
 
 def write_results(prefix: str | pathlib.Path, name: str, result: dict[str, Any],
-                  settings: dict[str, Any]) -> tuple[pathlib.Path, pathlib.Path]:
+                  settings: dict[str, Any], environment: Any = None
+                  ) -> tuple[pathlib.Path, pathlib.Path]:
+  """``PREFIX.json`` (method, metrics, settings, environment) and ``PREFIX.md`` (the row);
+  ``environment`` defaults to this process's: where the numbers were computed, e.g. which
+  XLA:CPU flags it ran with."""
   prefix = pathlib.Path(prefix)
   prefix.parent.mkdir(parents=True, exist_ok=True)
   json_path, md_path = prefix.with_name(prefix.name + '.json'), prefix.with_name(
       prefix.name + '.md')
-  # Where the numbers were computed, e.g. which XLA:CPU flags the process ran with.
-  environment = {'jax': jax.__version__, 'device': jax.devices()[0].device_kind,
-                 'xla_flags': os.environ.get('XLA_FLAGS', '')}
+  if environment is None:
+    environment = {'jax': jax.__version__, 'device': jax.devices()[0].device_kind,
+                   'xla_flags': os.environ.get('XLA_FLAGS', '')}
   json_path.write_text(json.dumps({'method': name, 'metrics': result, 'settings': settings,
                                    'environment': environment}, indent=2) + '\n')
   md_path.write_text(markdown_table(name, result))
@@ -265,12 +279,66 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   parser.add_argument('--subset', type=int,
                       help='N windows drawn at random from the split (see --subset-seed)')
   parser.add_argument('--subset-seed', type=int, default=0, help='seed of --subset')
+  parser.add_argument('--shard', metavar='I/N',
+                      help='score only block I (from 0) of the selected windows cut into N '
+                      'contiguous blocks; --merge adds the N results up')
+  parser.add_argument('--merge', nargs='+', metavar='JSON',
+                      help='add up the results of --shard 0/N ... N-1/N (no scoring)')
   parser.add_argument('--seed', type=int, default=0,
                       help='goal-sampling keys: window r of the split (its record index) is '
                       'sampled with fold_in(fold_in(key(SEED), 0 best-of-K or 1 NLL draws), r), '
                       'as visualize --seed; not the track seeds of predict --seed (default 0)')
   parser.add_argument('--output', help='output prefix for .json and .md')
   return parser.parse_args(argv)
+
+
+# Settings in which the blocks of one --shard selection differ.
+SHARD_SETTINGS = ('shard',)
+
+
+def merge_shards(paths: Sequence[str], output: str | None
+                 ) -> tuple[str, dict[str, Any], pathlib.Path]:
+  """Adds up the results of ``--shard 0/N`` ... ``N-1/N``; returns like ``run``."""
+  shards = []
+  for path in paths:
+    try:
+      data = json.loads(pathlib.Path(path).read_text())
+      shard = tuple(data['settings']['shard'])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+      raise EvaluationError(f'--merge: {path} is not a result of evaluate --shard '
+                            f'({type(e).__name__}: {e})') from None
+    shards.append((path, shard, data))
+  count = shards[0][1][1]
+  found = sorted(shard for _, shard, _ in shards)
+  if found != [(i, count) for i in range(count)]:
+    names = ', '.join(f'{i}/{n}' for i, n in found)
+    raise EvaluationError(f'--merge: needs blocks 0/{count} to {count - 1}/{count} once each, '
+                          f'got {names}')
+  first = shards[0][2]
+  common = {k: v for k, v in first['settings'].items() if k not in SHARD_SETTINGS}
+  for path, _, data in shards[1:]:
+    settings = {k: v for k, v in data['settings'].items() if k not in SHARD_SETTINGS}
+    differ = sorted(k for k in set(common) | set(settings) if common.get(k) != settings.get(k))
+    if data['method'] != first['method']:
+      differ.insert(0, 'method')
+    if differ:
+      raise EvaluationError(f'--merge: {path} and {shards[0][0]} differ in '
+                            f'{", ".join(differ)}')
+  total = sum(data['metrics']['num_windows'] for _, _, data in shards)
+  if total != common['selected_windows']:
+    raise EvaluationError(f'--merge: the blocks hold {total} windows, the selection '
+                          f'{common["selected_windows"]}')
+  result = {key: sum(data['metrics'][key] * data['metrics']['num_windows']
+                     for _, _, data in shards) / total
+            for key in first['metrics'] if key != 'num_windows'}
+  result['num_windows'] = total
+  ordered = sorted(shards, key=lambda item: item[1])
+  settings = {**common, 'merged': [str(path) for path, _, _ in ordered]}
+  prefix = pathlib.Path(output or re.sub(r'_shard\d+of\d+$', '',
+                                         str(pathlib.Path(paths[0]).with_suffix(''))))
+  write_results(prefix, first['method'], result, settings,
+                environment=[data['environment'] for _, _, data in ordered])
+  return first['method'], result, prefix
 
 
 def score_predictions(args: argparse.Namespace, config: ml_collections.ConfigDict | None
@@ -313,8 +381,12 @@ def score_predictions(args: argparse.Namespace, config: ml_collections.ConfigDic
 def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
   """Evaluates as the flags say; returns (method name, metrics, output prefix)."""
   from goalnet_jax import predict
-  if sum(flag is not None for flag in (args.checkpoint, args.baseline, args.predictions)) != 1:
-    raise EvaluationError('pass exactly one of --checkpoint, --baseline and --predictions')
+  sources = (args.checkpoint, args.baseline, args.predictions, args.merge)
+  if sum(flag is not None for flag in sources) != 1:
+    raise EvaluationError('pass exactly one of --checkpoint, --baseline, --predictions and '
+                          '--merge')
+  if args.merge is not None:
+    return merge_shards(args.merge, args.output)
   for flag in ('num_samples', 'batch_size'):
     if getattr(args, flag) < 1:
       raise EvaluationError(f'--{flag.replace("_", "-")} must be positive')
@@ -324,8 +396,12 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     raise EvaluationError('pass at most one of --subset and --max-windows')
   predict.check_ttst_threshold(args.ttst_threshold, EvaluationError)
   predict.check_decode_chunk(args.decode_chunk, EvaluationError)
+  shard = windows.parse_shard(args.shard) if args.shard is not None else None
   config = load_config_file(args.config) if args.config else None
   if args.predictions is not None:
+    if shard is not None:
+      raise EvaluationError('--shard: scores a model or the baseline; a predictions file is '
+                            'scored whole')
     return score_predictions(args, config)
   predictor = None
   if args.checkpoint:
@@ -359,16 +435,13 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
                     nll_samples=nll_samples, seed=args.seed, scale=predictor.scale)
 
   data_dir = args.data_dir or (config.data.get('data_dir') if config else None)
+  boxes = None  # windows parsed from the annotations; None: read from the records
   if args.data_root or (name == 'synthetic' and not args.data_dir):
     if predictor is not None and predictor.uses_scene:
       raise EvaluationError('--data-root: annotations have no scenes; this model needs the '
                             'TFDS records built with clips')
     boxes = windows.annotation_windows(name, args.data_root, args.split)
-    records = windows.selected_records(len(boxes), subset=args.subset,
-                                       subset_seed=args.subset_seed,
-                                       max_windows=args.max_windows)
-    total_windows = len(records)
-    batches = windows.window_batches(boxes[records], args.batch_size, records)
+    num_windows = len(boxes)
     settings['source'] = args.data_root or 'synthetic generator'
   else:
     from goalnet_jax import input_pipeline
@@ -377,24 +450,33 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     # The baseline reads only the boxes, which do not depend on the scale.
     scale = predictor.scale if predictor else float(config.data.scale if config else 1.0)
     try:
-      records = None
       source, _ = input_pipeline.open_split(data_dir, name, args.split)
-      if args.subset is not None:
-        records = windows.random_subset(len(source), args.subset, args.subset_seed)
-      dataset = input_pipeline.create_dataset(
-          data_dir, name, args.split, batch_size=args.batch_size, scale=scale, train=False,
-          with_scene=bool(predictor and predictor.uses_scene), records=records)
-    except (input_pipeline.DatasetNotFoundError, ValueError) as e:
+    except input_pipeline.DatasetNotFoundError as e:
       raise EvaluationError(f'--data-dir: {e}') from None
-    batches = windows.limit_windows(dataset, args.max_windows)
-    total_windows = len(source) if records is None else len(records)
-    if args.max_windows is not None:
-      total_windows = min(total_windows, args.max_windows)
+    num_windows = len(source)
     settings['source'] = str(data_dir)
-  if records is not None and args.subset is not None:
+  records = windows.selected_records(num_windows, subset=args.subset,
+                                     subset_seed=args.subset_seed, max_windows=args.max_windows)
+  if args.subset is not None:
     settings.update(subset=args.subset, subset_seed=args.subset_seed,
                     subset_records=[int(i) for i in records])
-  total = math.ceil(total_windows / args.batch_size)
+  if shard is not None:
+    settings.update(shard=list(shard), selected_windows=len(records))
+    records = windows.shard_block(records, *shard)
+    if not len(records):
+      raise EvaluationError(f'--shard {args.shard}: block {shard[0]} of '
+                            f'{settings["selected_windows"]} windows in {shard[1]} is empty')
+    prefix = f'{prefix}_shard{shard[0]}of{shard[1]}'
+  if boxes is None:
+    try:
+      batches = input_pipeline.create_dataset(
+          data_dir, name, args.split, batch_size=args.batch_size, scale=scale, train=False,
+          with_scene=bool(predictor and predictor.uses_scene), records=records)
+    except ValueError as e:
+      raise EvaluationError(f'--data-dir: {e}') from None
+  else:
+    batches = windows.window_batches(boxes[records], args.batch_size, records)
+  total = math.ceil(len(records) / args.batch_size)
   result = evaluate_batches(batches, predict_batch, num_samples=num_samples,
                             ttst=not args.no_ttst, nll_samples=nll_samples, total=total)
   write_results(prefix, method, result, settings)

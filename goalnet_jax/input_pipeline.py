@@ -45,7 +45,7 @@ import cv2
 import grain
 import numpy as np
 
-from goalnet_jax import geometry
+from goalnet_jax import geometry, windows
 
 WINDOW_LENGTH = 60
 
@@ -184,10 +184,9 @@ def _eval_indices(records: np.ndarray, batch_size: int, shard_index: int,
   """This shard's contiguous block of ``records``, padded with -1 to a count equal on every
   shard."""
   block = math.ceil(len(records) / shard_count)
-  start = min(shard_index * block, len(records))
-  stop = min(start + block, len(records))
+  mine = windows.shard_block(records, shard_index, shard_count)
   indices = np.full(math.ceil(block / batch_size) * batch_size, -1, np.int64)
-  indices[:stop - start] = records[start:stop]
+  indices[:len(mine)] = mine
   return indices
 
 

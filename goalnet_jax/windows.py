@@ -3,7 +3,8 @@
 ``split_windows`` reads the windows with their ids from the annotations or the TFDS records, in
 SPEC §2 order; ``selected_records`` picks the ones ``--subset N`` (drawn with ``--subset-seed``)
 or ``--max-windows N`` (the first N) ask for, as ``evaluate``, ``predict --split`` and training's
-benchmark score all draw them; ``window_batches`` and ``limit_windows`` batch them.
+benchmark score all draw them; ``shard_block`` cuts a selection into the contiguous blocks of
+``evaluate --shard I/N``; ``window_batches`` and ``limit_windows`` batch them.
 
 A predictions file is an ``.npz`` (``np.savez``) holding, for every selected window in order:
 
@@ -131,6 +132,26 @@ def selected_records(num_windows: int, *, subset: int | None = None, subset_seed
       raise SplitError('pass at most one of --subset and --max-windows')
     return random_subset(num_windows, subset, subset_seed)
   return np.arange(num_windows if max_windows is None else min(num_windows, max_windows))
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+  """``'I/N'`` of ``--shard`` -> ``(I, N)`` with 0 <= I < N."""
+  try:
+    index, count = (int(part) for part in text.split('/'))
+  except ValueError:
+    raise SplitError(f'--shard: {text!r} is not I/N (e.g. 0/4)') from None
+  if not 0 <= index < count:
+    raise SplitError(f'--shard: {text!r} needs 0 <= I < N')
+  return index, count
+
+
+def shard_block(records: np.ndarray, index: int, count: int) -> np.ndarray:
+  """Block ``index`` of ``records`` cut into ``count`` contiguous blocks of
+  ``ceil(len / count)`` (the last ones shorter or empty): ``--shard I/N``, and each process's
+  share of an evaluation pass."""
+  block = -(-len(records) // count)
+  start = min(index * block, len(records))
+  return records[start:start + block]
 
 
 def selection_name(what: str, num_windows: int, records: np.ndarray, subset: int | None,

@@ -91,6 +91,57 @@ def test_model_evaluation_cli(workdir, tmp_path, monkeypatch, capsys):
   assert 'GoalNet (none, TTST)' in capsys.readouterr().out
 
 
+def test_blocks_scored_apart_merge_to_the_whole_selection(workdir, tmp_path):
+  # The model with NLL draws: every window's keys come from its record index, so blocks of 3
+  # and 2 windows (batch 3 both, as test_model_evaluation_cli) add up to one run over all 5.
+  common = ['--checkpoint', str(workdir), '--dataset', 'synthetic', '--split', 'test',
+            '--max-windows', '5', '--batch-size', '3', '--num-samples', '4', '--nll-samples', '5']
+  assert evaluate.main(common + ['--output', str(tmp_path / 'whole')]) == 0
+  for i in (1, 0):
+    assert evaluate.main(common + ['--shard', f'{i}/2', '--output', str(tmp_path / 'part')]) == 0
+  blocks = [json.loads((tmp_path / f'part_shard{i}of2.json').read_text()) for i in (0, 1)]
+  assert [b['metrics']['num_windows'] for b in blocks] == [3, 2]
+  assert [b['settings']['shard'] for b in blocks] == [[0, 2], [1, 2]]
+  assert evaluate.main(['--merge', str(tmp_path / 'part_shard1of2.json'),
+                        str(tmp_path / 'part_shard0of2.json')]) == 0
+  merged = json.loads((tmp_path / 'part.json').read_text())
+  whole = json.loads((tmp_path / 'whole.json').read_text())
+  assert merged['metrics']['num_windows'] == 5
+  for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse', 'kde_nll'):
+    np.testing.assert_allclose(merged['metrics'][key], whole['metrics'][key], rtol=1e-6,
+                               err_msg=key)
+  assert merged['settings']['merged'] == [str(tmp_path / f'part_shard{i}of2.json')
+                                          for i in (0, 1)]
+  assert len(merged['environment']) == 2
+
+
+def test_merge_refuses_incomplete_or_mixed_blocks(tmp_path, capsys):
+  common = ['--baseline', 'cv', '--dataset', 'synthetic', '--max-windows', '10']
+  for i in range(3):
+    assert evaluate.main(common + ['--shard', f'{i}/3', '--output', str(tmp_path / 'cv')]) == 0
+  assert evaluate.main(common + ['--output', str(tmp_path / 'whole')]) == 0
+  assert evaluate.main(common[:-1] + ['12', '--shard', '2/3', '--output',
+                                      str(tmp_path / 'other')]) == 0
+  block = lambda name, i: str(tmp_path / f'{name}_shard{i}of3.json')
+  assert evaluate.main(['--merge', block('cv', 0), block('cv', 1), block('cv', 2)]) == 0
+  whole = json.loads((tmp_path / 'whole.json').read_text())['metrics']
+  merged = json.loads((tmp_path / 'cv.json').read_text())['metrics']
+  assert merged['num_windows'] == whole['num_windows'] == 10
+  np.testing.assert_allclose(merged['cmse'], whole['cmse'], rtol=1e-6)  # float32 batch sums
+  capsys.readouterr()
+  assert evaluate.main(['--merge', block('cv', 0), block('cv', 2)]) == 2
+  assert evaluate.main(['--merge', block('cv', 0), block('cv', 1), block('other', 2)]) == 2
+  assert evaluate.main(['--merge', str(tmp_path / 'whole.json')]) == 2
+  assert evaluate.main(common + ['--shard', '3/3']) == 2
+  assert evaluate.main(common[:-1] + ['2', '--shard', '2/3']) == 2
+  lines = capsys.readouterr().err.strip().splitlines()
+  assert len(lines) == 5 and all(line.startswith('error: ') for line in lines), lines
+  assert 'got 0/3, 2/3' in lines[0]
+  assert 'differ in max_windows, selected_windows' in lines[1]
+  assert 'not a result of evaluate --shard' in lines[2]
+  assert '0 <= I < N' in lines[3] and 'is empty' in lines[4]
+
+
 def test_cli_errors_are_one_line(tmp_path, capsys):
   assert evaluate.main(['--split', 'test']) == 2
   assert evaluate.main(['--baseline', 'cv', '--dataset', 'jaad']) == 2
