@@ -292,8 +292,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   return parser.parse_args(argv)
 
 
-# Settings in which the blocks of one --shard selection differ.
-SHARD_SETTINGS = ('shard',)
+# Settings in which the blocks of one --shard selection may differ: the block, and where the
+# records were read (the same built records on another machine, in another folder).
+SHARD_SETTINGS = ('shard', 'source')
 
 
 def merge_shards(paths: Sequence[str], output: str | None
@@ -333,7 +334,8 @@ def merge_shards(paths: Sequence[str], output: str | None
             for key in first['metrics'] if key != 'num_windows'}
   result['num_windows'] = total
   ordered = sorted(shards, key=lambda item: item[1])
-  settings = {**common, 'merged': [str(path) for path, _, _ in ordered]}
+  settings = {**common, 'merged': [str(path) for path, _, _ in ordered],
+              'sources': [data['settings'].get('source') for _, _, data in ordered]}
   prefix = pathlib.Path(output or re.sub(r'_shard\d+of\d+$', '',
                                          str(pathlib.Path(paths[0]).with_suffix(''))))
   write_results(prefix, first['method'], result, settings,
