@@ -9,11 +9,40 @@ from __future__ import annotations
 
 import os
 import pathlib
+import shutil
 import tarfile
+import tempfile
 
 import pytest
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+_XLA_CACHE = pytest.StashKey[str]()
+
+
+def pytest_configure(config):
+  """One persistent XLA compilation cache for the session and the CLI processes it starts.
+
+  Many tests build the same program: the train step of one small configuration that differs
+  only in logging or validation settings (a new ``jax.jit`` each, since the step caches on the
+  whole config), the released model's predictor at one batch size in-process and from the
+  command line. With the cache each is compiled once per session (test_train.py: the second
+  configuration starts in 13 s instead of 104 s). A cache the user set up
+  (``JAX_COMPILATION_CACHE_DIR``) is used and left in place.
+  """
+  if os.environ.get('JAX_COMPILATION_CACHE_DIR'):
+    return
+  cache = tempfile.mkdtemp(prefix='goalnet-jax-test-xla-cache-')
+  config.stash[_XLA_CACHE] = cache
+  os.environ['JAX_COMPILATION_CACHE_DIR'] = cache  # inherited by subprocesses
+  import jax
+  jax.config.update('jax_compilation_cache_dir', cache)
+
+
+def pytest_unconfigure(config):
+  cache = config.stash.get(_XLA_CACHE, None)
+  if cache is not None:
+    os.environ.pop('JAX_COMPILATION_CACHE_DIR', None)
+    shutil.rmtree(cache, ignore_errors=True)
 
 
 def _shared_root() -> pathlib.Path:
