@@ -22,12 +22,11 @@ _XLA_CACHE = pytest.StashKey[str]()
 def pytest_configure(config):
   """One persistent XLA compilation cache for the session and the CLI processes it starts.
 
-  Many tests build the same program: the train step of one small configuration that differs
-  only in logging or validation settings (a new ``jax.jit`` each, since the step caches on the
-  whole config), the released model's predictor at one batch size in-process and from the
-  command line. With the cache each is compiled once per session (test_train.py: the second
-  configuration starts in 13 s instead of 104 s). A cache the user set up
-  (``JAX_COMPILATION_CACHE_DIR``) is used and left in place.
+  The training tests build the same train and eval steps for configurations that differ only
+  in logging or validation settings (a new ``jax.jit`` each, since the steps cache on the whole
+  config); with the cache XLA compiles them once per session (the second such configuration
+  starts in 13 s instead of 104 s). A cache the user set up (``JAX_COMPILATION_CACHE_DIR``) is
+  used and left in place.
   """
   if os.environ.get('JAX_COMPILATION_CACHE_DIR'):
     return
