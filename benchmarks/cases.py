@@ -31,8 +31,8 @@ from configs import base
 from goalnet_jax import checkpoints, geometry, heatmaps, losses, metrics, models, parallel, predict
 from goalnet_jax import sampling, train, trunk_cache
 
-# Canvases 288x480, 96x128, 64x64 (the demo's), 64x96.
-SCALES = {'paper': 0.25, 'reduced': 1 / 16, 'demo': 1 / 32, 'tiny': 0.05}
+# Canvases 288x480, 96x128, 32x64 (the demo's), 64x96.
+SCALES = {'paper': 0.25, 'reduced': 1 / 16, 'demo': 1 / 34, 'tiny': 0.05}
 NUM_SAMPLES = 20  # K
 # Goals per trajectory-decoder call in inference: all 20 at once needs 17 GiB at 480x288 and
 # batch 8 (XLA's buffer assignment), 4 at a time 3.4 GiB.

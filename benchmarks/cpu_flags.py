@@ -6,7 +6,7 @@ prediction (K=20) with YNNPACK convolutions (XLA:CPU's own default) and with Eig
 process), alternating the settings round by round so that both see the same machine load. It
 reports the median of each and the Eigen / YNNPACK speed ratio per case, as JSON and Markdown
 (default ``benchmarks/results/cpu_flags``). The batch sizes are the ones our configs train and
-evaluate with at each scale: demo (1/32) trains with 2, jaad_cpu (1/16) with 8, the paper's
+evaluate with at each scale: demo (1/34) trains with 2, jaad_cpu (1/16) with 8, the paper's
 0.25 with 8; prediction is timed at batch 8 (1 at the paper's scale, as ``predict`` runs).
 """
 

@@ -1,7 +1,10 @@
-"""Demo: synthetic tracks, trajectory-only model at scale 1/32; about 3 minutes on 2 CPU cores.
+"""Demo: synthetic tracks, trajectory-only model at scale 1/34; 2-3 minutes on 2 CPU cores.
 
-The final 1x1 biases start at the prior-probability value (SPEC §5): a Gaussian target sums to
-about 1 over the canvas, so its mean is 1 / (H * W) and log(1 / (64 * 64)) = -8.3 (-16 leaves
+Scale 1/34 puts the 56x31 frame on a 32x64 canvas. At 1/32 the 60x34 frame needs 64x64, half of
+it padding: one epoch there took 1.43x as long for the same validation C_MSE (4,487 at 1/32,
+4,546 at 1/34, constant velocity 8,053; both runs beside one other job on the 2 cores).
+The final 1x1 biases start near the prior-probability value (SPEC §5): a Gaussian target sums to
+about 1 over the canvas, so its mean is 1 / (H * W) and log(1 / (32 * 64)) = -7.6 (-16 leaves
 the logits flat for the whole epoch: the network first spends its steps raising the bias).
 Adam 1e-3 with a short warm-up on batches of 2: at a fixed budget of about 750 windows, more
 and smaller updates localise much sooner (one epoch of the earlier synthetic tracks: C_MSE
@@ -20,7 +23,7 @@ from configs import base
 def get_config() -> ml_collections.ConfigDict:
   config = base.get_config()
   config.data.name = 'synthetic'
-  config.data.scale = 1 / 32
+  config.data.scale = 1 / 34
   config.data.hflip = True
   config.data.rotate90 = False
   config.data.build_if_missing = True

@@ -2,23 +2,24 @@
 
 XLA reads ``XLA_FLAGS`` once, when the first backend starts, so a flag set after that has no
 effect. XLA:CPU runs convolutions through YNNPACK by default; Eigen's are faster for GoalNet
-from the 1/16 canvas (96x128) up and YNNPACK's at the demo's 64x64 (measured side by side with
+from the 1/16 canvas (96x128) up and YNNPACK's at 64x64 (measured side by side with
 ``python -m benchmarks.cpu_flags``, numbers in docs/performance.md):
 
 ============  ===============  =====================  ============================
 canvas        scale            train step (Eigen)     TTST prediction (Eigen)
 ============  ===============  =====================  ============================
-64x64         1/32 (demo)      0.94x YNNPACK's speed  0.83x
+64x64         1/32             0.94x YNNPACK's speed  0.83x
 96x128        1/16 (jaad_cpu)  1.64x                  1.36x
 288x480       0.25 (paper)     1.31x                  1.42x
 ============  ===============  =====================  ============================
 
-So importing ``goalnet_jax`` sets Eigen convolutions (the large-canvas default), and the entry
-points that know their canvas before their first computation call ``apply(canvas)``: training
-(from its config), loading a model for inference (``checkpoints.load_for_inference``, used by
-``evaluate``, ``predict`` and ``visualize``), the exported predictor, ``benchmarks.run`` and
-``goalnet_jax.trunk_cache``. A convolution flag in the ``XLA_FLAGS`` the process started with is
-the user's choice and is never changed. On GPU and TPU these flags do nothing.
+The demo's 32x64 (1/34) is smaller than 64x64. So importing ``goalnet_jax`` sets Eigen convolutions
+(the large-canvas default), and the entry points that know their canvas before their first
+computation call ``apply(canvas)``: training (from its config), loading a model for inference
+(``checkpoints.load_for_inference``, used by ``evaluate``, ``predict`` and ``visualize``), the
+exported predictor, ``benchmarks.run`` and ``goalnet_jax.trunk_cache``. A convolution flag in the
+``XLA_FLAGS`` the process started with is the user's choice and is never changed. On GPU and TPU
+these flags do nothing.
 
 This module imports nothing but ``os``: it must not start a backend.
 """
@@ -31,7 +32,7 @@ from typing import Sequence
 CONVOLUTION_FLAG = '--xla_cpu_experimental_ynn_fusion_type'
 EIGEN_CONVOLUTIONS = f'{CONVOLUTION_FLAG}=-individual_convolution'
 YNNPACK_CONVOLUTIONS = f'{CONVOLUTION_FLAG}=+individual_convolution'
-# Canvases of at least this many pixels use Eigen convolutions: between the demo's 64x64 (4,096;
+# Canvases of at least this many pixels use Eigen convolutions: between 64x64 (4,096;
 # YNNPACK faster) and 1/16's 96x128 (12,288; Eigen faster).
 EIGEN_MIN_PIXELS = 8192
 # XLA_FLAGS as the process started (before this package changed it): the user's own flags.
