@@ -17,6 +17,13 @@ import pytest
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 _XLA_CACHE = pytest.StashKey[str]()
+# The longest test files, longest first (``pytest --durations=0``, summed per file). The pytest
+# workers take whole files in collection order, so starting these first keeps both busy to the
+# end instead of leaving one to finish a long file alone. Only the speed depends on it.
+LONGEST_FILES = ('test_train.py', 'test_device_run.py', 'test_train_demo.py', 'test_export.py',
+                 'test_stream.py', 'test_benchmarks.py', 'test_official_train_step.py',
+                 'test_released_model.py', 'test_models.py', 'test_evaluate.py',
+                 'test_predictions_file.py', 'test_xla_defaults.py')
 
 
 def pytest_configure(config):
@@ -42,6 +49,12 @@ def pytest_unconfigure(config):
   if cache is not None:
     os.environ.pop('JAX_COMPILATION_CACHE_DIR', None)
     shutil.rmtree(cache, ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+  """The files of ``LONGEST_FILES`` first, in that order; the others after them, as collected."""
+  rank = {name: i for i, name in enumerate(LONGEST_FILES)}
+  items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
 
 
 def _shared_root() -> pathlib.Path:
