@@ -305,6 +305,11 @@ def merge_shards(paths: Sequence[str], output: str | None
     try:
       data = json.loads(pathlib.Path(path).read_text())
       shard = tuple(data['settings']['shard'])
+      # The other fields the merge reads: a hand-edited file fails here, in one line.
+      missing = [key for key, where in (('method', data), ('selected_windows', data['settings']),
+                                        ('num_windows', data['metrics'])) if key not in where]
+      if missing:
+        raise KeyError(', '.join(missing))
     except (OSError, ValueError, KeyError, TypeError) as e:
       raise EvaluationError(f'--merge: {path} is not a result of evaluate --shard '
                             f'({type(e).__name__}: {e})') from None

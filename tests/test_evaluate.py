@@ -140,6 +140,12 @@ def test_merge_refuses_incomplete_or_mixed_blocks(tmp_path, capsys):
   assert 'differ in max_windows, selected_windows' in lines[1]
   assert 'not a result of evaluate --shard' in lines[2]
   assert '0 <= I < N' in lines[3] and 'is empty' in lines[4]
+  edited = json.loads(pathlib.Path(block('cv', 1)).read_text())
+  del edited['metrics']['num_windows']
+  pathlib.Path(block('cv', 1)).write_text(json.dumps(edited))
+  assert evaluate.main(['--merge', block('cv', 0), block('cv', 1), block('cv', 2)]) == 2
+  error = capsys.readouterr().err.strip()
+  assert error.count('\n') == 0 and "KeyError: 'num_windows'" in error, error
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
