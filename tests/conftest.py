@@ -33,7 +33,8 @@ def pytest_configure(config):
   in logging or validation settings (a new ``jax.jit`` each, since the steps cache on the whole
   config); with the cache XLA compiles them once per session (the second such configuration
   starts in 13 s instead of 104 s). A cache the user set up (``JAX_COMPILATION_CACHE_DIR``) is
-  used and left in place.
+  used and left in place. The pytest-xdist workers start after this ran in the main process, so
+  they inherit its variable and share its cache.
   """
   if os.environ.get('JAX_COMPILATION_CACHE_DIR'):
     return
