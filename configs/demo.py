@@ -2,7 +2,8 @@
 
 Scale 1/34 puts the 56x31 frame on a 32x64 canvas. At 1/32 the 60x34 frame needs 64x64, half of
 it padding: one epoch there took 1.43x as long for the same validation C_MSE (4,487 at 1/32,
-4,546 at 1/34, constant velocity 8,053; both runs beside one other job on the 2 cores).
+4,546 at 1/34, constant velocity 8,053; ``train.run`` of this config with stage 'goalnet' and
+only ``data.scale`` changed, both runs beside one other job on the 2 cores).
 The final 1x1 biases start near the prior-probability value (SPEC §5): a Gaussian target sums to
 about 1 over the canvas, so its mean is 1 / (H * W) and log(1 / (32 * 64)) = -7.6 (-16 leaves
 the logits flat for the whole epoch: the network first spends its steps raising the bias).
