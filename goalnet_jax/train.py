@@ -222,16 +222,9 @@ def create_train_state(config: ml_collections.ConfigDict, model, mesh) -> TrainS
                     rng=rng)
 
 
-@functools.lru_cache(maxsize=8)
-def _jitted_init(model, height: int, width: int, with_scene: bool, mesh):
-  """Jitted rng -> (params, other collections, state rng); cached (compiling it is slow).
-
-  Compiling is slow because of the initialisers, not the forward pass that ``model.init``
-  traces (XLA drops it: no output depends on it). ``model.lazy_init`` on shape-only inputs,
-  which skips the forward pass, compiled in about the same time and gave the same variables
-  (configs/jaad_cpu.py, 96x128: 127 s against 139 s, 2 shared CPU cores under load 8), so the
-  plain ``init`` stays.
-  """
+def init_fn(model, height: int, width: int, with_scene: bool
+            ) -> Callable[[jax.Array], tuple[Any, Any, jax.Array]]:
+  """The pure rng -> (params, other collections, state rng) that ``create_train_state`` jits."""
 
   def init(rng):
     init_rng, state_rng = jax.random.split(rng)
@@ -243,7 +236,26 @@ def _jitted_init(model, height: int, width: int, with_scene: bool, mesh):
     model_state = {k: v for k, v in variables.items() if k != 'params'}
     return params, model_state, state_rng
 
-  return jax.jit(init, out_shardings=parallel.replicated(mesh))
+  return init
+
+
+# The initialisation runs once: compiled without the backend's (LLVM's) optimisations, whose
+# work on its hundreds of initialisers (threefry bits, then their scaling) was most of a run's
+# start-up. ``python -m benchmarks.init_compile`` (configs/jaad_cpu.py, 96x128, beside another
+# job on 2 cores): compiled in 23.7 s instead of 50.1 s; 86 of the 248 parameter arrays differ
+# from the optimised build's, by at most 3 units in the last place.
+INIT_COMPILER_OPTIONS = {'xla_backend_optimization_level': 0}
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_init(model, height: int, width: int, with_scene: bool, mesh):
+  """``init_fn`` jitted, unoptimised (``INIT_COMPILER_OPTIONS``) and cached.
+
+  The forward pass that ``model.init`` traces is not what costs: XLA drops it (no output
+  depends on it), and ``model.lazy_init``, which skips it, compiled in the same time.
+  """
+  return jax.jit(init_fn(model, height, width, with_scene),
+                 out_shardings=parallel.replicated(mesh), compiler_options=INIT_COMPILER_OPTIONS)
 
 
 # --------------------------------------------------------------------------------- the steps

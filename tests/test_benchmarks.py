@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from benchmarks import run, timing
@@ -64,3 +65,12 @@ def test_markdown_has_every_section(results):
 def test_bad_option_is_a_one_line_error(capsys):
   assert run.main(['--sections', 'train,speed']) == 2
   assert "--sections: unknown ['speed']" in capsys.readouterr().err
+
+
+def test_init_compile_measures_differences_in_units_in_the_last_place():
+  from benchmarks import init_compile
+  one_up = np.nextafter(np.float32(1), np.float32(2))
+  three_toward_zero = np.float32(-0.5) - 3 * np.spacing(np.float32(-0.5))
+  got = np.array([one_up, three_toward_zero, 0.0], np.float32)
+  assert init_compile.ulps(np.array([1.0, -0.5, 0.0], np.float32), got) == 3.0
+  assert init_compile.ulps(got, got) == 0.0
