@@ -35,7 +35,8 @@ def data_dir(tmp_path_factory):
 
 
 def small_config(data_dir):
-  """The demo at scale 1/64 (32x32 canvas); trains on the 69-window test split (17 steps)."""
+  """The demo at scale 1/64 (32x32 canvas); trains on the 69-window test split (17 steps an
+  epoch), checkpoints at step 25, the epoch ends and the stop."""
   config = demo.get_config()
   config.stage = 'goalnet'
   config.data.data_dir = str(data_dir)
@@ -48,7 +49,8 @@ def small_config(data_dir):
   config.train.warmup_steps = 2
   config.train.num_epochs = 2
   config.train.log_every = 1
-  config.train.checkpoint_every = 5
+  # Few saves: each costs seconds (Orbax writes the state's 754 arrays one by one).
+  config.train.checkpoint_every = 25
   return config
 
 
@@ -223,6 +225,7 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path
       yield batch
 
   monkeypatch.setattr(train, 'train_batches', batches)
+  config.train.checkpoint_every = 5
   with pytest.raises(train.TrainingError, match='non-finite training loss'):
     train.train_and_evaluate(config, tmp_path)
   params = _params(tmp_path)
