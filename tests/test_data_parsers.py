@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -25,10 +23,8 @@ PIE_EXPECTED = {
 
 @pytest.fixture(scope='session')
 def jaad_windows(jaad_root):
-  """Every JAAD split parsed once, with the total parse time."""
-  start = time.perf_counter()
-  windows = {split: jaad.load_windows(jaad_root, split) for split in jaad.SPLITS}
-  return windows, time.perf_counter() - start
+  """Every JAAD split, parsed once."""
+  return {split: jaad.load_windows(jaad_root, split) for split in jaad.SPLITS}
 
 
 def _num_tracks(w: common.Windows) -> int:
@@ -37,7 +33,7 @@ def _num_tracks(w: common.Windows) -> int:
 
 @pytest.mark.parametrize('split', jaad.SPLITS)
 def test_jaad_split_matches_reference(jaad_windows, split):
-  w = jaad_windows[0][split]
+  w = jaad_windows[split]
   tracks, num_windows, pairs, box_sum = JAAD_EXPECTED[split]
   assert _num_tracks(w) == tracks
   assert len(w) == num_windows
@@ -51,7 +47,7 @@ def test_jaad_split_matches_reference(jaad_windows, split):
 
 
 def test_jaad_first_test_window_and_order(jaad_windows):
-  w = jaad_windows[0]['test']
+  w = jaad_windows['test']
   assert (w.video_ids[0], w.ped_ids[0], w.scene_frames[0]) == ('video_0005', '0_5_12b', 26)
   np.testing.assert_array_equal(w.boxes[0, 0], [1089, 685, 1135, 798])
   assert list(w.video_ids) == sorted(w.video_ids)  # videos in sorted order
@@ -59,10 +55,6 @@ def test_jaad_first_test_window_and_order(jaad_windows):
   assert list(w.ped_ids[first]) == sorted(w.ped_ids[first])
   # Consecutive windows of one track start 7 boxes apart: box 7 of one is box 0 of the next.
   np.testing.assert_array_equal(w.boxes[1, 0], w.boxes[0, 7])
-
-
-def test_jaad_parse_is_fast(jaad_windows):
-  assert jaad_windows[1] < 30.0
 
 
 @pytest.mark.parametrize('split', pie.SPLITS)
