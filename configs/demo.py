@@ -1,4 +1,4 @@
-"""Demo: synthetic tracks, trajectory-only model at scale 1/34; about 3.5 minutes on 2 CPU cores.
+"""Demo: synthetic tracks, trajectory-only model at scale 1/34; 3.5–5 minutes on 2 CPU cores.
 
 Scale 1/34 puts the 56x31 frame on a 32x64 canvas. At 1/32 the 60x34 frame needs 64x64, half of
 it padding: one epoch there took 1.43x as long for the same validation C_MSE (4,487 at 1/32,
