@@ -179,14 +179,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 
 def select_cpu_convs(library: str | None, scales: tuple[str, ...] = ()) -> None:
-  """Sets XLA:CPU's convolution library in XLA_FLAGS (effective if no backend started yet):
-  ``library`` if given, else the package default for the largest canvas of ``scales``."""
+  """Sets XLA:CPU's convolution library in XLA_FLAGS if no backend started yet: ``library`` if
+  given, else the package default for the largest canvas of ``scales``."""
   if library is None:
     canvases = [geometry.padded_size(*geometry.JAAD_IMAGE_SIZE, cases.SCALES[s]) for s in scales]
     xla_defaults.apply(max(canvases, key=lambda c: c[0] * c[1]) if canvases else None)
-    return
-  os.environ['XLA_FLAGS'] = xla_defaults.with_default(os.environ.get('XLA_FLAGS', ''),
-                                                      CPU_CONVS_FLAGS[library])
+  elif not xla_defaults.backend_started():
+    os.environ['XLA_FLAGS'] = xla_defaults.with_default(os.environ.get('XLA_FLAGS', ''),
+                                                        CPU_CONVS_FLAGS[library])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,12 +21,17 @@ exported predictor, ``benchmarks.run`` and ``goalnet_jax.trunk_cache``. A convol
 ``XLA_FLAGS`` the process started with is the user's choice and is never changed. On GPU and TPU
 these flags do nothing.
 
-This module imports nothing but ``os``: it must not start a backend.
+Once a backend has started, ``apply`` leaves ``XLA_FLAGS`` alone: the backend has read it, and a
+changed value would only change the key of JAX's persistent compilation cache (so that the
+programs compiled before it are compiled again) and the flags of the processes started later.
+
+This module imports nothing but ``os`` and ``sys``: it must not start a backend.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from typing import Sequence
 
 CONVOLUTION_FLAG = '--xla_cpu_experimental_ynn_fusion_type'
@@ -61,8 +66,15 @@ def with_default(xla_flags: str, default: str, user_flags: str = '') -> str:
   return ' '.join(kept + [default])
 
 
+def backend_started() -> bool:
+  """Whether JAX has started a backend in this process (found without importing JAX)."""
+  bridge = sys.modules.get('jax._src.xla_bridge')
+  return bridge is not None and bridge.backends_are_initialized()
+
+
 def apply(canvas: Sequence[int] | None = None) -> None:
-  """Sets the convolution library for ``canvas`` in ``os.environ['XLA_FLAGS']`` (effective if
-  no backend started yet; the user's own choice stands)."""
-  os.environ['XLA_FLAGS'] = with_default(os.environ.get('XLA_FLAGS', ''),
-                                         convolution_flag(canvas), USER_XLA_FLAGS)
+  """Sets the convolution library for ``canvas`` in ``os.environ['XLA_FLAGS']`` if no backend
+  has started yet (the user's own choice stands)."""
+  if not backend_started():
+    os.environ['XLA_FLAGS'] = with_default(os.environ.get('XLA_FLAGS', ''),
+                                           convolution_flag(canvas), USER_XLA_FLAGS)

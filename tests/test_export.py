@@ -78,9 +78,9 @@ def _predict_in_fresh_process(path: pathlib.Path, tmp_path: pathlib.Path, **inpu
 
 
 def _assert_same_predictions(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> None:
-  # To float32 rounding, not bit for bit: XLA reads the convolution library from XLA_FLAGS
-  # when a process's backend starts, and this one's may have started before a test changed
-  # the variable the child inherits (a centre of ~1,500 px moves by one or two ulps).
+  # To float32 rounding, not bit for bit: the child sets the convolution library for the
+  # file's canvas before its backend starts, while this process's backend runs with the flags
+  # it started with (a centre of ~1,500 px moves by one or two ulps).
   for key in ('goals', 'centers', 'boxes'):
     np.testing.assert_allclose(got[key], want[key], rtol=1e-6, atol=1e-4, err_msg=key)
 

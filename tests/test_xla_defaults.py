@@ -37,6 +37,7 @@ def test_a_flag_the_user_started_with_is_kept_as_given():
 
 
 def test_apply_sets_the_flag_for_the_canvas(monkeypatch):
+  monkeypatch.setattr(xla_defaults, 'backend_started', lambda: False)
   monkeypatch.setattr(xla_defaults, 'USER_XLA_FLAGS', '--xla_dump_to=/tmp/x')
   monkeypatch.setenv('XLA_FLAGS', f'--xla_dump_to=/tmp/x {EIGEN}')
   xla_defaults.apply((64, 64))
@@ -48,6 +49,16 @@ def test_apply_sets_the_flag_for_the_canvas(monkeypatch):
   monkeypatch.setenv('XLA_FLAGS', YNNPACK)
   xla_defaults.apply((288, 480))
   assert os.environ['XLA_FLAGS'] == YNNPACK
+
+
+def test_apply_leaves_the_flags_alone_once_a_backend_started(monkeypatch):
+  import jax
+  jax.numpy.zeros(1).block_until_ready()  # starts the backend (if no test did before)
+  assert xla_defaults.backend_started()
+  monkeypatch.setattr(xla_defaults, 'USER_XLA_FLAGS', '')
+  monkeypatch.setenv('XLA_FLAGS', EIGEN)
+  xla_defaults.apply((64, 64))
+  assert os.environ['XLA_FLAGS'] == EIGEN
 
 
 def _cli_xla_flags(tmp_path, args: list[str], xla_flags: str | None) -> str:
