@@ -131,7 +131,8 @@ def train_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: i
   config = make_config(module, SCALES[scale_name], batch, dtype)
   mesh = parallel.make_mesh()
   model = checkpoints.model_from_config(config)
-  state = train.create_train_state(config, model, mesh)
+  state = train.create_train_state(config, model, mesh,
+                                   init_variables(model, train.canvas_size(config)))
   data = train_batch(config, batch, with_scene=module == 'full')
   if module == 'cached':
     trunk_params = {'params': state.params['trunk']}
@@ -203,7 +204,7 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   whole = functools.partial(fn, decode_chunk=None)
   one_track = (variables, bbox_variables, obs_boxes[:1], None if scene is None else scene[:1],
                keys[:1])
-  flops, accessed = timing.cost(jax.jit(whole).lower(*one_track).compile())
+  flops, accessed = timing.cost_of(jax.jit(whole).lower(*one_track))
   measurement.flops, measurement.bytes_accessed = batch * flops, batch * accessed
   fields = _case_fields(module, scale_name, batch, dtype, measurement, batch)
   fields['trajectories_per_s'] = fields.pop('items_per_s')
@@ -295,16 +296,14 @@ def module_costs(scale_name: str, dtype: str) -> dict[str, Any]:
   }
   out = {}
   for name, (method, args) in pieces.items():
-    compiled = jax.jit(lambda v, *a, method=method: model.apply(v, *a, method=method)).lower(
-        variables, *args).compile()
-    flops, _ = timing.cost(compiled)
+    flops, _ = timing.cost_of(jax.jit(
+        lambda v, *a, method=method: model.apply(v, *a, method=method)).lower(variables, *args))
     out[name] = {'params': models.parameter_count(params[name]), 'gflops': flops / 1e9,
                  'gmacs': flops / 2e9}
   bbox_vars = jax.eval_shape(models.BBoxWH().init, jax.random.key(0),
                              _abstract((1, models.BBOX_IN)))
-  compiled = jax.jit(models.BBoxWH().apply).lower(bbox_vars, _abstract((1, models.BBOX_IN))
-                                                 ).compile()
-  flops, _ = timing.cost(compiled)
+  flops, _ = timing.cost_of(jax.jit(models.BBoxWH().apply).lower(
+      bbox_vars, _abstract((1, models.BBOX_IN))))
   out['bbox'] = {'params': models.parameter_count(bbox_vars), 'gflops': flops / 1e9,
                  'gmacs': flops / 2e9}
   groups = {'extract': ('trunk', 'head'), 'trajectory': ('encoder', 'goal_decoder', 'traj_decoder'),

@@ -80,6 +80,17 @@ def cost(compiled: Any) -> tuple[float, float]:
   return float(analysis.get('flops', 0.0)), float(analysis.get('bytes accessed', 0.0))
 
 
+# XLA's cost analysis reads the program after its HLO passes, which run at every backend
+# optimisation level: a program compiled only for its cost skips LLVM's optimisations.
+COST_ONLY_COMPILER_OPTIONS = {'xla_backend_optimization_level': 0,
+                              'xla_llvm_disable_expensive_passes': True}
+
+
+def cost_of(lowered: Any) -> tuple[float, float]:
+  """``cost`` of a lowered program compiled for its cost only (never run)."""
+  return cost(lowered.compile(COST_ONLY_COMPILER_OPTIONS))
+
+
 def memory_bytes(compiled: Any) -> int:
   """Arguments + outputs + temporaries - aliased bytes of a compiled executable (0 if unknown)."""
   stats = compiled.memory_analysis()

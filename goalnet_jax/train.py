@@ -208,11 +208,22 @@ def load_trunk_weights(config: ml_collections.ConfigDict, params: Any) -> Any:
   return {**params, 'trunk': trunk}
 
 
-def create_train_state(config: ml_collections.ConfigDict, model, mesh) -> TrainState:
-  """Initial state from ``config.seed``, replicated over ``mesh``."""
-  height, width = canvas_size(config)
-  init = _jitted_init(model, height, width, config.model.scene != 'none', mesh)
-  params, model_state, rng = init(jax.random.PRNGKey(config.seed))
+def create_train_state(config: ml_collections.ConfigDict, model, mesh,
+                       variables: Any | None = None) -> TrainState:
+  """Initial state from ``config.seed``, replicated over ``mesh``.
+
+  ``variables`` (all of the model's collections) replace the seeded initialisation where given:
+  the speed benchmarks draw them on the host, since a step's speed does not depend on the
+  values and compiling the initialisation would add tens of seconds to every case.
+  """
+  if variables is None:
+    height, width = canvas_size(config)
+    init = _jitted_init(model, height, width, config.model.scene != 'none', mesh)
+    params, model_state, rng = init(jax.random.PRNGKey(config.seed))
+  else:
+    params = variables['params']
+    model_state = parallel.replicate({k: v for k, v in variables.items() if k != 'params'}, mesh)
+    rng = parallel.replicate(jax.random.split(jax.random.PRNGKey(config.seed))[1], mesh)
   params = parallel.replicate(load_trunk_weights(config, params), mesh)
   tx, plateau = make_optimizer(config), make_plateau(config)
   opt_state, plateau_state = jax.jit(
