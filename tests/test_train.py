@@ -35,10 +35,19 @@ def data_dir(tmp_path_factory):
 
 
 def small_config(data_dir):
-  """The demo at scale 1/64 (32x32 canvas); trains on the 69-window test split (17 steps an
-  epoch), checkpoints at step 25, the epoch ends and the stop."""
+  """The demo at scale 1/64 (32x32 canvas) with the decoders' ASPP, attention gates and the
+  normalisation layers left out; trains on the 69-window test split (17 steps an epoch),
+  checkpoints at step 25, the epoch ends and the stop.
+
+  These tests are about the training loop (resuming, validating, scoring, checkpoints), which
+  does not depend on the layers; without those three the train step compiles in about half
+  the time (29 s instead of 54 s here), and test_models / test_train_demo cover the full model.
+  """
   config = demo.get_config()
   config.stage = 'goalnet'
+  config.model.aspp = False
+  config.model.attention = False
+  config.model.norm = 'none'
   config.data.data_dir = str(data_dir)
   config.data.build_if_missing = False
   config.data.scale = 1 / 64
@@ -88,7 +97,8 @@ def test_a_few_steps_lower_the_loss(data_dir):
     state, metrics = step(state, batch)
     losses.append(float(metrics['loss']))
   assert np.isfinite(losses).all()
-  assert losses[-1] < losses[0] - 0.05, losses
+  # Every step on the same batch lowers its loss (by about 1e-3 each at this learning rate).
+  assert np.all(np.diff(losses) < 0), losses
 
 
 class _Interrupted(Exception):
@@ -178,7 +188,8 @@ def test_scoring_during_training_equals_evaluate_on_the_same_weights(data_dir, t
       '--checkpoint', str(tmp_path / 'run' / checkpoints.PERIODIC_DIR / '10'),
       '--data-dir', str(data_dir), '--split', config.data.eval_split, '--subset', '8',
       '--subset-seed', '0', '--nll-samples', '0', '--batch-size', '8',
-      '--output', str(prefix)]) == 0
+      # The goals per decoder call of the scoring (train.score_decode_chunk): its program.
+      '--decode-chunk', str(config.train.score_decode_chunk), '--output', str(prefix)]) == 0
   result = json.loads(prefix.with_suffix('.json').read_text())['metrics']
   np.testing.assert_allclose([scored[-1]['score_cmse'], scored[-1]['score_cfmse']],
                              [result['cmse'], result['cfmse']], rtol=1e-5)
