@@ -177,21 +177,24 @@ def test_predict_cli_exported_writes_the_checkpoint_json(workdir, exported_file,
       'image_size': list(helpers.TINY_IMAGE_SIZE),
       'tracks': [{'id': f'p{i}', 'boxes': b.tolist()} for i, b in enumerate(walking_tracks(5))]}))
   outputs = {}
-  for batch_size in (3, 2):  # 5 tracks: the last batch padded either way
-    for flag, model in (('--checkpoint', workdir), ('--exported', exported_file)):
-      out = tmp_path / f'{flag[2:]}_{batch_size}.json'
-      assert predict.main([flag, str(model), '--input', str(tracks), '--output', str(out),
-                           '--num-samples', str(K), '--batch-size', str(batch_size),
-                           '--seed', '3']) == 0
-      outputs[flag, batch_size] = json.loads(out.read_text())
+  # 5 tracks: the last batch padded either way. The checkpoint runs at batch 3 only, the
+  # program the other tests of this file compile.
+  for flag, model, batch_size in (('--checkpoint', workdir, 3), ('--exported', exported_file, 3),
+                                  ('--exported', exported_file, 2)):
+    out = tmp_path / f'{flag[2:]}_{batch_size}.json'
+    assert predict.main([flag, str(model), '--input', str(tracks), '--output', str(out),
+                         '--num-samples', str(K), '--batch-size', str(batch_size),
+                         '--seed', '3']) == 0
+    outputs[flag, batch_size] = json.loads(out.read_text())
+  want = outputs['--checkpoint', 3]
   for batch_size in (3, 2):
-    want, got = outputs['--checkpoint', batch_size], outputs['--exported', batch_size]
+    got = outputs['--exported', batch_size]
     assert {k: v for k, v in got.items() if k != 'predictions'} == {
         k: v for k, v in want.items() if k != 'predictions'}
     assert [p['id'] for p in got['predictions']] == ['p0', 'p1', 'p2', 'p3', 'p4']
-    for a, b in zip(want['predictions'], got['predictions']):
-      np.testing.assert_allclose(b['boxes'], a['boxes'], rtol=0, atol=1e-4)
-      np.testing.assert_allclose(b['goals'], a['goals'], rtol=0, atol=1e-4)
+  for a, b in zip(want['predictions'], outputs['--exported', 3]['predictions']):
+    np.testing.assert_allclose(b['boxes'], a['boxes'], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(b['goals'], a['goals'], rtol=0, atol=1e-4)
   # A track's futures depend on its seed, not on the batch it is in (up to float rounding).
   for a, b in zip(outputs['--exported', 3]['predictions'],
                   outputs['--exported', 2]['predictions']):

@@ -189,9 +189,12 @@ def test_predict_split_subset_is_what_evaluate_subset_scores(synthetic_windows, 
   with np.load(tmp_path / 'subset.npz') as got:
     np.testing.assert_array_equal(got['ped'], synthetic_windows.ped_ids[records])
     boxes = got['boxes']
-  # Record r keeps its seed track_seeds(1, N)[r], whichever windows are drawn with it.
-  want = predict.Predictor(workdir, num_samples=K)(
-      synthetic_windows.boxes[records, :15],
-      seeds=predict.track_seeds(1, len(synthetic_windows))[records])
-  # Batches of 3 against one of 4: equal up to float32 rounding.
-  np.testing.assert_allclose(boxes, want['boxes'], rtol=1e-6, atol=0)
+  # Record r keeps its seed track_seeds(1, N)[r], whichever windows are drawn with it. The
+  # check predicts in the command's batches of 3, the second one padded (its compiled program).
+  predictor = predict.Predictor(workdir, num_samples=K)
+  take = np.minimum(np.arange(6), 3)
+  obs = synthetic_windows.boxes[records, :15][take]
+  seeds = predict.track_seeds(1, len(synthetic_windows))[records][take]
+  want = np.concatenate([predictor(obs[i:i + 3], seeds=seeds[i:i + 3])['boxes']
+                         for i in (0, 3)])[:4]
+  np.testing.assert_allclose(boxes, want, rtol=1e-6, atol=0)

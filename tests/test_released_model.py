@@ -46,7 +46,7 @@ def test_predict_cli_on_a_walking_track(tmp_path):
                                 'tracks': [{'id': 'walker', 'boxes': boxes}]}))
   out = tmp_path / 'preds.json'
   assert predict.main(['--checkpoint', str(RELEASED), '--input', str(tracks), '--output',
-                       str(out), '--batch-size', '1']) == 0
+                       str(out), '--batch-size', '8']) == 0  # the scoring test's program
   future = np.asarray(json.loads(out.read_text())['predictions'][0]['boxes'])
   assert future.shape == (20, 45, 4) and np.isfinite(future).all()
   # Boxes stay where a pedestrian walking right at 6 px per frame could be in 1.5 s.
