@@ -395,18 +395,13 @@ def test_cli_input_errors(workdir, demo, tmp_path, capsys, case):
 def test_replay_jaad_test_tracks_equals_predictor(jaad_root):
   """Three pedestrians of a JAAD test video fed frame by frame (appearing at different
   frames, one vanishing) give Predictor's futures on the same windows with the same seeds."""
-  from goalnet_jax.windows import split_windows
-  windows = split_windows('jaad', 'test', data_root=str(jaad_root))
+  from data_prep import common
+  # One video's annotations (parsing the whole test split would take seconds more).
+  tracks = {t.ped_id: t for t in common.parse_cvat_tracks(
+      jaad_root / 'annotations' / 'video_0016.xml', video_id='video_0016')}
   peds = ['0_16_71', '0_16_67', '0_16_73']  # all in view from frame 0 to at least 171
-  track_boxes = {}  # track id -> {frame: box} from the windows
-  for i, ped in enumerate(peds):
-    rows = np.flatnonzero((windows.video_ids == 'video_0016') & (windows.ped_ids == ped))
-    assert len(rows)
-    boxes = {}
-    for row in rows:
-      for t, box in enumerate(windows.boxes[row]):
-        boxes[int(windows.scene_frames[row]) - 14 + t] = box
-    track_boxes[i] = boxes
+  track_boxes = {i: dict(zip(tracks[ped].frames.tolist(), tracks[ped].boxes))
+                 for i, ped in enumerate(peds)}  # track id -> {frame: box}
   starts, ends = {0: 0, 1: 3, 2: 6}, {0: 20, 1: 22, 2: 22}
   predictor = predict.Predictor(CHECKPOINT, num_samples=4)
   s = stream.StreamingPredictor(predictor, num_samples=4, seed=3, batch_sizes=(4,))
