@@ -112,7 +112,8 @@ def run_sections(args: argparse.Namespace, argv: list[str]) -> int:
   if 'test' in args.sections:
     untrained = None if (workdir / 'config.json').exists() else f'no training workdir {workdir}'
     record.section('test', lambda s: scoring.score_test_split(
-        s, workdir, out / 'tfds', out, args.test_windows, plan.eval_batch_size),
+        s, workdir, out / 'tfds', out, args.test_windows, plan.eval_batch_size,
+        config.train.score_decode_chunk),
                    skip=no_data or untrained)
   record.section('epoch', lambda s: scoring.epoch_times(s, record.results))
   record.log(f"wrote {out / (RESULTS_NAME + '.json')} and {out / (RESULTS_NAME + '.md')}")

@@ -11,16 +11,20 @@ from benchmarks.device_run.plan import (AUTHORS_EPOCH_HOURS, AUTHORS_EPOCH_SAMPL
                                         JAAD_TRAIN_WINDOWS, TEST_SEED, epoch_hours)
 
 def score_test_split(section: dict[str, Any], workdir: pathlib.Path, data_dir: pathlib.Path,
-                     out: pathlib.Path, windows: int, batch_size: int) -> None:
+                     out: pathlib.Path, windows: int, batch_size: int, decode_chunk: int) -> None:
   """Best of 20 with TTST (the best-by-validation weights) and constant velocity on the same
-  seeded test windows, as ``python -m goalnet_jax.evaluate --subset`` scores them."""
+  seeded test windows, as ``python -m goalnet_jax.evaluate --subset`` scores them.
+
+  ``decode_chunk`` goals per decoder call: the training segment's scoring program
+  (``train.score_decode_chunk``), which this process compiled already.
+  """
   from goalnet_jax import evaluate
   common = ['--data-dir', str(data_dir), '--split', 'test', '--subset', str(windows),
             '--subset-seed', str(TEST_SEED), '--batch-size', str(batch_size)]
   start = time.perf_counter()
   method, model, _ = evaluate.run(evaluate.parse_args(
-      ['--checkpoint', str(workdir), '--nll-samples', '0', '--output',
-       str(out / 'eval_test')] + common))
+      ['--checkpoint', str(workdir), '--nll-samples', '0', '--decode-chunk', str(decode_chunk),
+       '--output', str(out / 'eval_test')] + common))
   model_s = time.perf_counter() - start
   _, baseline, _ = evaluate.run(evaluate.parse_args(
       ['--baseline', 'cv', '--dataset', 'jaad', '--output', str(out / 'eval_cv_test')]
