@@ -67,9 +67,10 @@ def with_default(xla_flags: str, default: str, user_flags: str = '') -> str:
 
 
 def backend_started() -> bool:
-  """Whether JAX has started a backend in this process (found without importing JAX)."""
-  bridge = sys.modules.get('jax._src.xla_bridge')
-  return bridge is not None and bridge.backends_are_initialized()
+  """Whether JAX has started a backend in this process (found without importing JAX; False
+  where this JAX lacks the private query, which keeps the flags settable as before)."""
+  started = getattr(sys.modules.get('jax._src.xla_bridge'), 'backends_are_initialized', None)
+  return started is not None and started()
 
 
 def apply(canvas: Sequence[int] | None = None) -> None:
