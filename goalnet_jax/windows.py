@@ -20,9 +20,11 @@ A predictions file is an ``.npz`` (``np.savez``) holding, for every selected win
 from __future__ import annotations
 
 import dataclasses
+import functools
+import os
 import pathlib
 import zipfile
-from typing import Iterable, Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
@@ -74,16 +76,49 @@ def limit_windows(batches: Iterable[Batch], max_windows: int | None) -> Iterator
 
 def annotation_split(name: str, root: str | None, split: str):
   """The ``data_prep.common.Windows`` (boxes and ids) of a split parsed from the annotations
-  (the synthetic generator at its default size for ``'synthetic'``)."""
-  from data_prep import jaad, pie, synthetic
+  (the synthetic generator at its default size for ``'synthetic'``).
+
+  A split parsed once is kept, read-only, while no file under ``root`` changes: JAAD's test
+  split takes about 9 s to parse, and a session that scores a model next to the baseline (or
+  evaluates, then predicts) asks for it again.
+  """
+  from data_prep import synthetic
   if name == 'synthetic':
     return synthetic.load_windows(split)
-  loaders = {'jaad': jaad.load_windows, 'pie': pie.load_windows}
-  if name not in loaders:
+  if name not in ('jaad', 'pie'):
     raise SplitError(f'--dataset: unknown dataset {name!r} (jaad, pie or synthetic)')
   if root is None:
     raise SplitError(f'--data-root: needed to parse {name} annotations')
-  return loaders[name](root, split)
+  root = pathlib.Path(root).resolve()
+  return _parsed_split(name, root, split, _file_stamps(root))
+
+
+# What the JAAD and PIE parsers read under a dataset root.
+PARSED_FOLDERS = ('annotations', 'split_ids')
+
+
+def _file_stamps(root: pathlib.Path) -> tuple[tuple[str, int, int], ...]:
+  """(path, size, modification time) of every file the parsers read under ``root`` (a few
+  ms for JAAD's)."""
+  stamps = []
+  for top in PARSED_FOLDERS:
+    for folder, _, files in os.walk(root / top):
+      for file in files:
+        stat = os.stat(os.path.join(folder, file))
+        stamps.append((os.path.join(folder, file), stat.st_size, stat.st_mtime_ns))
+  return tuple(sorted(stamps))
+
+
+@functools.lru_cache(maxsize=4)
+def _parsed_split(name: str, root: pathlib.Path, split: str, stamps: tuple) -> Any:
+  del stamps  # part of the cache key only
+  from data_prep import jaad, pie
+  parsed = {'jaad': jaad.load_windows, 'pie': pie.load_windows}[name](root, split)
+  for field in dataclasses.fields(parsed):
+    value = getattr(parsed, field.name)
+    if isinstance(value, np.ndarray):
+      value.setflags(write=False)  # shared by every later caller
+  return parsed
 
 
 def annotation_windows(name: str, root: str | None, split: str) -> np.ndarray:

@@ -142,3 +142,23 @@ def test_pie_drops_outside_boxes_and_other_labels(tmp_path):
   assert w.scene_frames[0] == 24
   with pytest.raises(common.DatasetError, match='set05'):
     pie.load_windows(tmp_path, 'val')
+
+
+def test_a_parsed_split_is_kept_until_an_annotation_changes(tmp_path, monkeypatch):
+  from goalnet_jax import windows
+  boxes = h.walking_boxes(70, x0=1, y0=2, dx=0.5)
+  root = _root(tmp_path, [h.track_xml('0_1_1', range(70), boxes)])
+  parses = []
+  load = jaad.load_windows
+  monkeypatch.setattr(jaad, 'load_windows', lambda *args: parses.append(args) or load(*args))
+  first = windows.annotation_split('jaad', str(root), 'train')
+  assert windows.annotation_split('jaad', str(root / '.'), 'train') is first
+  assert len(parses) == 1
+  with pytest.raises(ValueError, match='read-only'):
+    first.boxes[0, 0, 0] = 0.0  # shared with every later caller
+  xml = root / 'annotations' / 'video_0001.xml'
+  xml.write_text(h.annotation_xml([h.track_xml('0_1_1', range(70), boxes + 1)], width=96,
+                                  height=64))
+  changed = windows.annotation_split('jaad', str(root), 'train')
+  assert len(parses) == 2
+  np.testing.assert_array_equal(changed.boxes[0], boxes[:60] + 1)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from goalnet_jax import evaluate, export, metrics, predict
-from goalnet_jax.windows import random_subset
+from goalnet_jax.windows import annotation_split, random_subset
 
 import helpers
 
@@ -39,8 +39,7 @@ def scores(prefix: pathlib.Path) -> dict:
 
 
 def test_constant_velocity_file_scores_like_the_baseline(jaad_root, tmp_path):
-  from data_prep import jaad
-  windows = jaad.load_windows(jaad_root, 'test')
+  windows = annotation_split('jaad', str(jaad_root), 'test')  # parsed once for the CLIs too
   path = write_file(tmp_path / 'cv.npz', windows, numpy_constant_velocity(windows))
   common = ['--dataset', 'jaad', '--data-root', str(jaad_root), '--split', 'test',
             '--batch-size', '1024']
