@@ -85,10 +85,10 @@ def test_a_cli_process_runs_with_the_default_unless_the_user_set_the_flag(
   assert _cli_xla_flags(tmp_path, BASELINE, users) == expected
 
 
-@pytest.mark.parametrize('users, expected', [(None, YNNPACK), (EIGEN, EIGEN)])
-def test_evaluating_a_small_canvas_model_picks_ynnpack_unless_the_user_chose(
-    tmp_path, users, expected):
+def test_evaluating_a_small_canvas_model_picks_ynnpack(tmp_path):
+  # The user's own flag standing over this choice is the same ``with_default`` as the
+  # baseline's above (and ``test_apply_sets_the_flag_for_the_canvas``): one model run suffices.
   workdir = helpers.make_workdir(tmp_path / 'model')  # a 64x96 canvas
   args = ['--checkpoint', str(workdir), '--dataset', 'synthetic', '--split', 'val',
           '--max-windows', '2', '--num-samples', '2', '--nll-samples', '0', '--batch-size', '2']
-  assert _cli_xla_flags(tmp_path, args, users) == expected
+  assert _cli_xla_flags(tmp_path, args, None) == YNNPACK
