@@ -45,6 +45,53 @@ def pytest_configure(config):
   jax.config.update('jax_compilation_cache_dir', cache)
 
 
+# Whether the user chose the optimisation level (JAX_DISABLE_MOST_OPTIMIZATIONS) for the run.
+_USER_OPTIMISATION = 'JAX_DISABLE_MOST_OPTIMIZATIONS' in os.environ
+
+
+def _compile_optimised(optimised: bool) -> None:
+  """The level of the programs compiled from now on here and in the CLI processes started."""
+  import jax
+  jax.config.update('jax_disable_most_optimizations', not optimised)
+  os.environ['JAX_DISABLE_MOST_OPTIMIZATIONS'] = '0' if optimised else '1'
+
+
+@pytest.fixture(scope='module', autouse=True)
+def _module_optimisation(request):
+  """Compiles without the backend's (LLVM's) optimisations, unless marked ``optimized_xla``.
+
+  Most tests run each large program once or twice, and its compile is most of their time: the
+  authors' train step compiles in 12.8 s unoptimised against 21.7 s and then runs in 1.0 s
+  against 0.5 s (``tests/test_official_train_step.py``'s step, one process, one after the
+  other). The modules and tests marked ``optimized_xla`` run hundreds of steps or predictions
+  (or float64 convolutions, which unoptimised code runs several times slower), and would lose
+  more than the compile gains. The HLO is the same either way: results differ by float32
+  rounding at most. A level the user set (JAX_DISABLE_MOST_OPTIMIZATIONS) is left as it is.
+  Programs that JAX holds in memory are reused at the level they were compiled at.
+  """
+  if _USER_OPTIMISATION:
+    yield
+    return
+  _compile_optimised(request.node.get_closest_marker('optimized_xla') is not None)
+  yield
+  os.environ.pop('JAX_DISABLE_MOST_OPTIMIZATIONS', None)
+  import jax
+  jax.config.update('jax_disable_most_optimizations', False)
+
+
+@pytest.fixture(autouse=True)
+def _test_optimisation(request, _module_optimisation):
+  """A test marked ``optimized_xla`` in a module that is not compiles optimised."""
+  marked = request.node.get_closest_marker('optimized_xla') is not None
+  if _USER_OPTIMISATION or marked == (request.node.parent.get_closest_marker('optimized_xla')
+                                      is not None):
+    yield
+    return
+  _compile_optimised(marked)
+  yield
+  _compile_optimised(not marked)
+
+
 def pytest_unconfigure(config):
   cache = config.stash.get(_XLA_CACHE, None)
   if cache is not None:

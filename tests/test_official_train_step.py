@@ -90,6 +90,7 @@ def test_loss_equals_the_authors_in_float32(official_step):
   np.testing.assert_allclose(float(loss), float(official_step['io.loss']), rtol=1e-6)
 
 
+@pytest.mark.optimized_xla  # float64 convolutions, several times slower unoptimised
 def test_every_gradient_equals_the_authors_in_float64(official_step):
   # float32 gradients differ from the float64 reference by up to ~6e-4 of a tensor's largest
   # value (sums over the canvas); in float64 the gradient of the same code is exact to ~1e-7

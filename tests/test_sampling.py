@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from goalnet_jax import sampling
 
@@ -112,6 +113,7 @@ def test_flat_cdf_never_rises_over_zero_mass():
   np.testing.assert_array_equal(cdf[mass == 0], previous[mass == 0])
 
 
+@pytest.mark.optimized_xla  # ten million draws
 def test_ten_million_draws_never_hit_a_zeroed_pixel_and_follow_the_map():
   """SPEC §6: a pixel below the threshold is never drawn, and the others in proportion."""
   from scipy import stats

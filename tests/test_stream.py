@@ -16,6 +16,8 @@ from goalnet_jax import predict, stream, tracks
 
 import helpers
 
+pytestmark = pytest.mark.optimized_xla  # frame-by-frame replays: hundreds of predictions
+
 CHECKPOINT = pathlib.Path(__file__).resolve().parents[1] / 'checkpoints' / 'jaad_trajectory_only'
 K = 2  # futures per track in the tiny-model tests
 # Padded batch sizes of the tiny-model tests: every compiled shape costs seconds on a small CPU.

@@ -24,6 +24,8 @@ from goalnet_jax import train_bbox
 from goalnet_jax import training_common
 from tests.conftest import REPO_ROOT
 
+pytestmark = pytest.mark.optimized_xla  # the training loops run tens of steps each
+
 
 @pytest.fixture(scope='session')
 def data_dir(tmp_path_factory):

@@ -12,6 +12,8 @@ import pytest
 from configs import demo
 from goalnet_jax import train
 
+pytestmark = pytest.mark.optimized_xla  # a whole epoch: 376 steps
+
 
 @pytest.mark.slow
 def test_demo_beats_constant_velocity_on_validation(tmp_path):

@@ -15,8 +15,11 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 from tests.conftest import REPO_ROOT
+
+pytestmark = pytest.mark.optimized_xla  # training processes that run tens of steps
 
 COMMON = textwrap.dedent('''
     import sys
