@@ -81,6 +81,7 @@ def test_training_workdir(quick_run):
   out, results, _, _ = quick_run
   training = results['sections']['training']
   assert training['resumed_from_step'] == 0 and training['end_step'] >= 2
+  assert dict(plan.QUICK.model_overrides).items() <= training['model'].items()
   assert training['end_step'] % training['eval_every'] == 0
   _finite_positive(training, 'windows_per_s', 'steps_per_s', 'windows')
   workdir = out / 'train'

@@ -14,12 +14,15 @@ from benchmarks.device_run.plan import RECIPE, DeviceRunError, Plan
 from benchmarks.device_run.results import Run
 
 def training_config(plan: Plan, data_dir: pathlib.Path, eval_every: int):
-  """The best recipe (``configs/jaad_cpu.py``) at the plan's scale and validation sizes."""
+  """The best recipe (``configs/jaad_cpu.py``) at the plan's scale and validation sizes, with
+  the plan's model fields."""
   from configs import jaad_cpu
   config = jaad_cpu.get_config()
   config.stage = 'goalnet'
   config.data.data_dir = str(data_dir.absolute())
   config.data.scale = plan.data_scale
+  for field, value in plan.model_overrides:
+    config.model[field] = value
   config.data.max_eval_examples = plan.val_windows
   config.train.score_windows = plan.score_windows
   config.train.eval_batch_size = plan.eval_batch_size
@@ -114,7 +117,8 @@ def train_segment(section: dict[str, Any], config, workdir: pathlib.Path, minute
   height, width = train.canvas_size(config)
   step = latest_step(workdir)
   section.update({
-      'recipe': RECIPE, 'workdir': str(workdir), 'resumed_from_step': step,
+      'recipe': RECIPE, 'model': config.model.to_dict(), 'workdir': str(workdir),
+      'resumed_from_step': step,
       'scale': config.data.scale, 'canvas': [height, width],
       'batch_size': config.train.batch_size, 'eval_every': every,
       'val_windows': config.data.max_eval_examples, 'score_windows': config.train.score_windows,
