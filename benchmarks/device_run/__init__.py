@@ -36,8 +36,9 @@ and the process's peak RSS. Compiled programs are cached in DIR/jax_cache, so a 
 the same DIR (``--resume DIR/train``) compiles little.
 
 ``--quick`` runs the same code at tiny sizes (64x96 canvas, two videos per split, one speed
-case, two training steps, a handful of validation and test windows), compiled without XLA's
-backend optimisations, in 1-2 minutes on 2 CPU cores: the CI smoke test.
+case, two training steps of the smallest GoalNet (no ASPP, attention gates or norms), a handful
+of validation and test windows), compiled without XLA's backend optimisations, in 1-2 minutes
+on 2 CPU cores: the CI smoke test.
 
 One module per job: ``plan`` (what a run measures and at which sizes), ``results`` (the
 sections' record, its JSON and Markdown files), ``environment``, ``speed``, ``data``,
