@@ -78,9 +78,9 @@ def annotation_split(name: str, root: str | None, split: str):
   """The ``data_prep.common.Windows`` (boxes and ids) of a split parsed from the annotations
   (the synthetic generator at its default size for ``'synthetic'``).
 
-  A split parsed once is kept, read-only, while no file under ``root`` changes: JAAD's test
-  split takes about 9 s to parse, and a session that scores a model next to the baseline (or
-  evaluates, then predicts) asks for it again.
+  A split parsed once is kept, read-only, while no file under ``root``'s ``PARSED_FOLDERS``
+  changes: JAAD's test split takes seconds to parse, and a session that scores a model next to
+  the baseline (or evaluates, then predicts) asks for it again.
   """
   from data_prep import synthetic
   if name == 'synthetic':
