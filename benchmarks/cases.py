@@ -38,6 +38,9 @@ NUM_SAMPLES = 20  # K
 # batch 8 (XLA's buffer assignment), 4 at a time 3.4 GiB.
 DECODE_CHUNK = 4
 SCENE_MODULES = {'trajectory': 'none', 'full': 'features', 'cached': 'features'}
+# Fields of config.model for the smallest GoalNet (no ASPP, attention gates or normalisation
+# layers): the quick smoke runs' model, whose steps compile in about half the time.
+SMALLEST_GOALNET = (('aspp', False), ('attention', False), ('norm', 'none'))
 PAPER_TABLE1_G = {'extract': 22.770, 'trajectory': 20.821, 'bbox': 0.174e-3}
 
 
@@ -54,10 +57,14 @@ def random_trunk_weights() -> str:
   return str(convert.save_checkpoint({'model': {'params': {'trunk': trunk}}}, folder))
 
 
-def make_config(module: str, scale: float, batch_size: int, dtype: str):
-  """The base (authors') config with real batches, one model and canvas per case."""
+def make_config(module: str, scale: float, batch_size: int, dtype: str,
+                model_overrides: tuple[tuple[str, Any], ...] = ()):
+  """The base (authors') config with real batches, one model and canvas per case;
+  ``model_overrides`` replace fields of config.model."""
   config = base.get_config()
   config.model.scene = SCENE_MODULES[module]
+  for field, value in model_overrides:
+    config.model[field] = value
   if config.model.scene == 'features':
     config.init.trunk_weights = random_trunk_weights()
   config.model.dtype = dtype
@@ -125,10 +132,10 @@ def cached_train_step(config, model):
   return jax.jit(step, donate_argnums=0)
 
 
-def train_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: int
-               ) -> dict[str, Any]:
+def train_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: int,
+               model_overrides: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
   """Samples/s of one optimizer step on a batch of ``batch`` windows."""
-  config = make_config(module, SCALES[scale_name], batch, dtype)
+  config = make_config(module, SCALES[scale_name], batch, dtype, model_overrides)
   mesh = parallel.make_mesh()
   model = checkpoints.model_from_config(config)
   state = train.create_train_state(config, model, mesh,
@@ -145,6 +152,7 @@ def train_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: i
     args = (state, parallel.global_batch(data, mesh))
   measurement = timing.measure(step, args, iters=iters, carry=True)
   fields = _case_fields(module, scale_name, batch, dtype, measurement, batch)
+  fields['model_overrides'] = dict(model_overrides)
   fields['samples_per_s'] = fields.pop('items_per_s')
   return fields
 
@@ -175,7 +183,8 @@ def init_variables(model: models.GoalNet, canvas: tuple[int, int]) -> Any:
 
 
 def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: int,
-                   ttst: bool = True, num_samples: int = NUM_SAMPLES) -> dict[str, Any]:
+                   ttst: bool = True, num_samples: int = NUM_SAMPLES,
+                   model_overrides: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
   """Prediction of ``batch`` tracks, K futures each, through ``predict.predict_fn``.
 
   With random weights the goal map is nearly flat, the worst case for TTST's k-means (it runs
@@ -183,7 +192,7 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   the network alone, and ``ops_cases`` times TTST goal sampling on a peaked map.
   """
   scale = SCALES[scale_name]
-  config = make_config(module, scale, batch, dtype)
+  config = make_config(module, scale, batch, dtype, model_overrides)
   model = checkpoints.model_from_config(config)
   canvas = train.canvas_size(config)
   variables = init_variables(model, canvas)
@@ -207,6 +216,7 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   flops, accessed = timing.cost_of(jax.jit(whole).lower(*one_track))
   measurement.flops, measurement.bytes_accessed = batch * flops, batch * accessed
   fields = _case_fields(module, scale_name, batch, dtype, measurement, batch)
+  fields['model_overrides'] = dict(model_overrides)
   fields['trajectories_per_s'] = fields.pop('items_per_s')
   fields['num_samples'] = num_samples
   fields['goals'] = 'ttst' if ttst else 'top-k'

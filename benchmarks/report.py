@@ -41,6 +41,14 @@ def mib(value: int | None) -> str:
   return '–' if not value else f'{value / 2 ** 20:.0f}'
 
 
+def module_label(entry: dict[str, Any]) -> str:
+  """A case's module, with the model fields it changed (the quick runs' smallest GoalNet)."""
+  overrides = entry.get('model_overrides')
+  if not overrides:
+    return entry['module']
+  return f"{entry['module']} ({', '.join(f'{k}={v}' for k, v in overrides.items())})"
+
+
 def _canvas(entry: dict[str, Any]) -> str:
   height, width = entry['canvas']
   return f'{width}x{height}'
@@ -75,8 +83,8 @@ def markdown(results: dict[str, Any]) -> str:
     parts.append(table(
         ['module', 'canvas', 'batch', 'samples/s', 'step s', 'compile s', 'GFLOP/step',
          'GFLOP/s', 'of peak', 'memory MiB'],
-        [[e['module'], _canvas(e), e['batch'], e['samples_per_s'], e['median_s'], e['compile_s'],
-          e['gflops'], e['gflops_per_s'], f"{100 * e['peak_fraction']:.0f}%",
+        [[module_label(e), _canvas(e), e['batch'], e['samples_per_s'], e['median_s'],
+          e['compile_s'], e['gflops'], e['gflops_per_s'], f"{100 * e['peak_fraction']:.0f}%",
           mib(e['memory_bytes'])] for e in results['train']]))
   if results.get('inference'):
     parts.append('\n## Inference (K futures per track; goals by TTST or top-k without '
@@ -84,7 +92,7 @@ def markdown(results: dict[str, Any]) -> str:
     parts.append(table(
         ['module', 'canvas', 'batch', 'K', 'goals', 's/trajectory', 'trajectories/s', 'batch s',
          'compile s', 'GFLOP/batch', 'of peak', 'memory MiB'],
-        [[e['module'], _canvas(e), e['batch'], e['num_samples'], e['goals'],
+        [[module_label(e), _canvas(e), e['batch'], e['num_samples'], e['goals'],
           e['s_per_trajectory'],
           e['trajectories_per_s'], e['median_s'], e['compile_s'], e['gflops'],
           f"{100 * e['peak_fraction']:.0f}%", mib(e['memory_bytes'])]

@@ -12,8 +12,10 @@
 * parameters and XLA cost-analysis FLOPs per module next to the paper's Table 1;
 * the achieved FLOP/s of every case as a fraction of a dense matmul measured in the same run.
 
-``--quick`` runs every section once at 96x64, batch 1, trajectory module only (the CI smoke
-test, about a minute on 2 cores: compiling the steps is most of it).
+``--quick`` runs every section once at 96x64, batch 1, trajectory module only, its training
+and inference cases on the smallest GoalNet (no ASPP, attention gates or normalisation layers;
+the FLOPs section keeps the real modules): the CI smoke test, about a minute on 2 cores,
+compiling the steps most of it.
 Results go to ``--out`` (default benchmarks/results/) as ``results.json`` and ``results.md``.
 """
 
@@ -57,11 +59,13 @@ def plan(quick: bool, sections: tuple[str, ...], modules: tuple[str, ...],
     batches = batches or (1,)
     return {'sections': sections, 'modules': modules or ('trajectory',), 'train_scales': scales,
             'infer_scales': scales, 'batches': batches, 'train_iters': 1, 'infer_iters': 1,
-            'ops_iters': 2, 'matmul_n': 512, 'flops_scale': scales[0], 'goals': ('ttst',)}
+            'ops_iters': 2, 'matmul_n': 512, 'flops_scale': scales[0], 'goals': ('ttst',),
+            'model_overrides': cases.SMALLEST_GOALNET}
   return {'sections': sections, 'modules': modules or tuple(cases.SCENE_MODULES),
           'train_scales': scales or ('paper', 'reduced'), 'infer_scales': scales or ('paper',),
           'batches': batches or (1, 8), 'train_iters': 3, 'infer_iters': 2, 'ops_iters': 5,
-          'matmul_n': 2048, 'flops_scale': 'paper', 'goals': ('ttst', 'top-k')}
+          'matmul_n': 2048, 'flops_scale': 'paper', 'goals': ('ttst', 'top-k'),
+          'model_overrides': ()}
 
 
 def metadata(argv: list[str], dtype: str, quick: bool) -> dict[str, Any]:
@@ -103,7 +107,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
     for module in p['modules']:
       for scale in p['train_scales']:
         for batch in p['batches']:
-          entry = cases.train_case(module, scale, batch, dtype=dtype, iters=p['train_iters'])
+          entry = cases.train_case(module, scale, batch, dtype=dtype, iters=p['train_iters'],
+                                   model_overrides=p['model_overrides'])
           results['train'].append(entry)
           log(f"train {module} {scale} b{batch}: {entry['samples_per_s']:.3f} samples/s "
               f"(step {entry['median_s']:.3f} s, compile {entry['compile_s']:.1f} s)")
@@ -117,7 +122,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
         for batch in p['batches']:
           for goals in p['goals']:
             entry = cases.inference_case(module, scale, batch, dtype=dtype, ttst=goals == 'ttst',
-                                         iters=p['infer_iters'])
+                                         iters=p['infer_iters'],
+                                         model_overrides=p['model_overrides'])
             results['inference'].append(entry)
             log(f"predict {module} {scale} b{batch} {entry['goals']}: "
                 f"{entry['s_per_trajectory']:.3f} s/trajectory (batch {entry['median_s']:.3f} s, "

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks import run, timing
+from benchmarks import cases, run, timing
 
 TIMED_FIELDS = ('compile_s', 'median_s', 'min_s', 'gflops', 'gflops_per_s', 'memory_bytes',
                 'process_peak_rss_bytes', 'peak_fraction')
@@ -31,9 +31,11 @@ def test_sections_and_fields(results):
   assert data['meta']['quick'] and data['meta']['command'].startswith('python -m benchmarks.run')
   (train,) = data['train']
   assert train['module'] == 'trajectory' and train['canvas'] == [64, 96]
+  assert train['model_overrides'] == dict(cases.SMALLEST_GOALNET)
   _check_positive(train, TIMED_FIELDS + ('samples_per_s',))
   (infer,) = data['inference']
   assert infer['num_samples'] == 20 and infer['goals'] == 'ttst'
+  assert infer['model_overrides'] == dict(cases.SMALLEST_GOALNET)
   _check_positive(infer, TIMED_FIELDS + ('s_per_trajectory', 'trajectories_per_s'))
   ops = {e['op']: e for e in data['ops']}
   assert set(ops) == {'render_inputs', 'soft_argmax', 'ttst_goals', 'kmeans', 'upsample_x2_32ch'}
@@ -60,6 +62,8 @@ def test_markdown_has_every_section(results):
   for heading in ('## Parameters and FLOPs', '## Training step', '## Inference',
                   '## Ops alone'):
     assert heading in text
+  # The quick run's model is named in its rows.
+  assert text.count('| trajectory (aspp=False, attention=False, norm=none) |') == 2
 
 
 def test_bad_option_is_a_one_line_error(capsys):

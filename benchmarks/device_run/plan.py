@@ -76,8 +76,8 @@ class Plan:
   stream_tracks: tuple[int, ...]  # active tracks of the streaming latency cases
   stream_modes: tuple[str, ...]  # keys of benchmarks.stream_latency.MODES
   stream_frames: int  # frames timed per streaming case
-  # Fields of config.model replaced in the training segment's recipe (model, data.scale and
-  # the rest must match when a run resumes a workdir).
+  # Fields of config.model replaced in the speed cases' and the training segment's models
+  # (model, data.scale and the rest must match when a run resumes a workdir).
   model_overrides: tuple[tuple[str, object], ...] = ()
 
 
@@ -92,9 +92,8 @@ QUICK = Plan(speed_scale='tiny', speed_cases=(SpeedCase('predict', 'trajectory',
              data_scale=cases.SCALES['tiny'], videos_per_split=2, minutes=0.5, eval_every=2,
              log_every=1, val_windows=8, score_windows=4, eval_batch_size=4, test_windows=4,
              stream_tracks=(1,), stream_modes=('deterministic',), stream_frames=1,
-             # The same training code on the smallest GoalNet: its train step compiles in about
-             # half the time of the recipe's (no ASPP, attention gates or norms).
-             model_overrides=(('aspp', False), ('attention', False), ('norm', 'none')))
+             # The same code on the smallest GoalNet (speed case and training segment).
+             model_overrides=cases.SMALLEST_GOALNET)
 
 
 

@@ -152,7 +152,7 @@ def _speed_markdown(speed_section: dict[str, Any] | None) -> str:
     parts.append(report.table(
         ['module', 'dtype', 'canvas', 'batch', 'samples/s', 'step ms', 'compile s',
          'GFLOP/step', 'of peak', 'XLA memory MiB', 'h per JAAD epoch'],
-        [[e['module'], e['dtype'], f"{e['canvas'][1]}x{e['canvas'][0]}", e['batch'],
+        [[report.module_label(e), e['dtype'], f"{e['canvas'][1]}x{e['canvas'][0]}", e['batch'],
           e['samples_per_s'], 1e3 * e['median_s'], e['compile_s'], e['gflops'],
           f"{100 * e['peak_fraction']:.0f}%", report.mib(e['memory_bytes']), e['epoch_hours']]
          for e in done('train')]))
@@ -161,7 +161,7 @@ def _speed_markdown(speed_section: dict[str, Any] | None) -> str:
     parts.append(report.table(
         ['module', 'dtype', 'canvas', 'batch', 'ms/trajectory', 'trajectories/s', 'batch ms',
          'compile s', 'of peak', 'XLA memory MiB'],
-        [[e['module'], e['dtype'], f"{e['canvas'][1]}x{e['canvas'][0]}", e['batch'],
+        [[report.module_label(e), e['dtype'], f"{e['canvas'][1]}x{e['canvas'][0]}", e['batch'],
           1e3 * e['s_per_trajectory'], e['trajectories_per_s'], 1e3 * e['median_s'],
           e['compile_s'], f"{100 * e['peak_fraction']:.0f}%", report.mib(e['memory_bytes'])]
          for e in done('predict')]))

@@ -53,11 +53,11 @@ def speed_case(case: SpeedCase, plan: Plan) -> dict[str, Any]:
   """The fields of ``cases.train_case`` or ``cases.inference_case`` for ``case``."""
   if case.kind == 'train':
     fields = cases.train_case(case.module, plan.speed_scale, case.batch, dtype=case.dtype,
-                              iters=plan.train_iters)
+                              iters=plan.train_iters, model_overrides=plan.model_overrides)
     fields['epoch_hours'] = epoch_hours(fields['samples_per_s'])
     return fields
   return cases.inference_case(case.module, plan.speed_scale, case.batch, dtype=case.dtype,
-                              iters=plan.predict_iters)
+                              iters=plan.predict_iters, model_overrides=plan.model_overrides)
 
 
 def speed_summary(entry: dict[str, Any]) -> str:
