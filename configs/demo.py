@@ -1,9 +1,16 @@
-"""Demo: synthetic tracks, trajectory-only model at scale 1/34; 3.5–5 minutes on 2 CPU cores.
+"""Demo: synthetic tracks, the smallest trajectory-only GoalNet at scale 1/34; 2–4 minutes on
+2 CPU cores.
 
+The smallest GoalNet leaves out the decoders' ASPP, attention gates and normalisation layers:
+one epoch of the full trajectory module took 1.4x and 1.6x as long, for a validation C_MSE of
+4,279 against this model's 4,719 (constant velocity 8,053; ``python -m goalnet_jax.train
+--config.stage=goalnet`` of this config with and without the three fields, one after the other
+on the 2 cores, twice: 130 against 92 s and 180 against 113 s).
 Scale 1/34 puts the 56x31 frame on a 32x64 canvas. At 1/32 the 60x34 frame needs 64x64, half of
 it padding: one epoch there took 1.43x as long for the same validation C_MSE (4,487 at 1/32,
-4,546 at 1/34, constant velocity 8,053; ``train.run`` of this config with stage 'goalnet' and
-only ``data.scale`` changed, both runs beside one other job on the 2 cores).
+4,546 at 1/34, constant velocity 8,053; ``train.run`` of this config with the full trajectory
+module and stage 'goalnet', only ``data.scale`` changed, both runs beside one other job on the
+2 cores).
 The final 1x1 biases start near the prior-probability value (SPEC §5): a Gaussian target sums to
 about 1 over the canvas, so its mean is 1 / (H * W) and log(1 / (32 * 64)) = -7.6 (-16 leaves
 the logits flat for the whole epoch: the network first spends its steps raising the bias).
@@ -29,6 +36,9 @@ def get_config() -> ml_collections.ConfigDict:
   config.data.rotate90 = False
   config.data.build_if_missing = True
   config.model.scene = 'none'
+  config.model.aspp = False
+  config.model.attention = False
+  config.model.norm = 'none'
   config.model.final_bias_init = -8.0
   config.train.batch_size = 2
   config.train.grad_accum_steps = 1

@@ -37,19 +37,14 @@ def data_dir(tmp_path_factory):
 
 
 def small_config(data_dir):
-  """The demo at scale 1/64 (32x32 canvas) with the decoders' ASPP, attention gates and the
-  normalisation layers left out; trains on the 69-window test split (17 steps an epoch),
-  checkpoints at step 25, the epoch ends and the stop.
+  """The demo (the smallest GoalNet) at scale 1/64 (32x32 canvas); trains on the 69-window test
+  split (17 steps an epoch), checkpoints at step 25, the epoch ends and the stop.
 
   These tests are about the training loop (resuming, validating, scoring, checkpoints), which
-  does not depend on the layers; without those three the train step compiles in about half
-  the time (29 s instead of 54 s here), and test_models / test_train_demo cover the full model.
+  does not depend on the layers: test_models covers those.
   """
   config = demo.get_config()
   config.stage = 'goalnet'
-  config.model.aspp = False
-  config.model.attention = False
-  config.model.norm = 'none'
   config.data.data_dir = str(data_dir)
   config.data.build_if_missing = False
   config.data.scale = 1 / 64
