@@ -1,7 +1,7 @@
 """The demo (``python -m goalnet_jax.train`` without arguments) beats constant velocity.
 
 The one long test: it trains the demo configuration unchanged (its synthetic dataset built in a
-temporary folder, one epoch, 2–3 minutes on 2 CPU cores) and compares the validation C_MSE
+temporary folder, one epoch, 2–4 minutes on 2 CPU cores) and compares the validation C_MSE
 of the deterministic prediction with the constant-velocity baseline (SPEC §8) on the same split.
 """
 
