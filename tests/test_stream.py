@@ -18,7 +18,6 @@ import helpers
 
 pytestmark = pytest.mark.optimized_xla  # frame-by-frame replays: hundreds of predictions
 
-CHECKPOINT = pathlib.Path(__file__).resolve().parents[1] / 'checkpoints' / 'jaad_trajectory_only'
 K = 2  # futures per track in the tiny-model tests
 # Padded batch sizes of the tiny-model tests: every compiled shape costs seconds on a small CPU.
 BATCH_SIZES = (4, 8)
@@ -394,9 +393,11 @@ def test_cli_input_errors(workdir, demo, tmp_path, capsys, case):
 # --- Replay of real JAAD test tracks -------------------------------------------------------
 
 
-def test_replay_jaad_test_tracks_equals_predictor(jaad_root):
+def test_replay_jaad_test_tracks_equals_predictor(jaad_root, tiny):
   """Three pedestrians of a JAAD test video fed frame by frame (appearing at different
-  frames, one vanishing) give Predictor's futures on the same windows with the same seeds."""
+  frames, one vanishing) give Predictor's futures on the same windows with the same seeds.
+  The module's tiny model stands in for a trained one: the windows and seeds are under test,
+  not the weights, and its batch-4 program is compiled already."""
   from data_prep import common
   # One video's annotations (parsing the whole test split would take seconds more).
   tracks = {t.ped_id: t for t in common.parse_cvat_tracks(
@@ -405,8 +406,7 @@ def test_replay_jaad_test_tracks_equals_predictor(jaad_root):
   track_boxes = {i: dict(zip(tracks[ped].frames.tolist(), tracks[ped].boxes))
                  for i, ped in enumerate(peds)}  # track id -> {frame: box}
   starts, ends = {0: 0, 1: 3, 2: 6}, {0: 20, 1: 22, 2: 22}
-  predictor = predict.Predictor(CHECKPOINT, num_samples=4)
-  s = stream.StreamingPredictor(predictor, num_samples=4, seed=3, batch_sizes=(4,))
+  s = stream.StreamingPredictor(tiny, num_samples=K, seed=3, batch_sizes=(4,))
   results, windows_seen = {}, []
   for frame in range(23):
     boxes = {i: tuple(track_boxes[i][frame]) for i in range(len(peds))
@@ -424,7 +424,7 @@ def test_replay_jaad_test_tracks_equals_predictor(jaad_root):
   want = {'boxes': [], 'goals': []}
   for start in range(0, len(obs), 4):
     rows = np.minimum(np.arange(start, start + 4), len(obs) - 1)
-    out = predictor(obs[rows], seeds=seeds[rows])
+    out = tiny(obs[rows], seeds=seeds[rows])
     for key in want:
       want[key].append(out[key][:len(obs) - start])
   for key in want:
