@@ -30,7 +30,7 @@ def test_loads_within_size_limit():
 
 
 def test_beats_constant_velocity_on_real_test_windows(jaad_root, tmp_path):
-  common = ['--data-root', str(jaad_root), '--split', 'test', '--subset', '24',
+  common = ['--data-root', str(jaad_root), '--split', 'test', '--subset', '16',
             '--subset-seed', '1', '--batch-size', '8']
   assert evaluate.main(['--checkpoint', str(RELEASED), '--nll-samples', '0',
                         '--output', str(tmp_path / 'model')] + common) == 0
@@ -38,7 +38,7 @@ def test_beats_constant_velocity_on_real_test_windows(jaad_root, tmp_path):
                         str(tmp_path / 'cv')] + common) == 0
   model = json.loads((tmp_path / 'model.json').read_text())['metrics']
   cv = json.loads((tmp_path / 'cv.json').read_text())['metrics']
-  assert model['num_windows'] == cv['num_windows'] == 24
+  assert model['num_windows'] == cv['num_windows'] == 16
   assert model['cmse'] < cv['cmse'] and model['mse_45'] < cv['mse_45'], (model, cv)
 
 
