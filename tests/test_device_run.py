@@ -71,7 +71,7 @@ def test_speed_cases(quick_run):
   _, results, _, _ = quick_run
   speed = results['sections']['speed']
   (case,) = speed['cases']
-  assert case['kind'] == 'predict' and case['canvas'] == [64, 96] and case['num_samples'] == 20
+  assert case['kind'] == 'predict' and case['canvas'] == [32, 64] and case['num_samples'] == 20
   assert case['model_overrides'] == dict(plan.QUICK.model_overrides)
   _finite_positive(case, 'compile_s', 'median_s', 's_per_trajectory', 'trajectories_per_s',
                    'gflops', 'memory_bytes', 'peak_fraction')

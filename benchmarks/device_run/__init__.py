@@ -35,10 +35,10 @@ Every section records the device allocator's peak memory so far (where the runti
 and the process's peak RSS. Compiled programs are cached in DIR/jax_cache, so a second run into
 the same DIR (``--resume DIR/train``) compiles little.
 
-``--quick`` runs the same code at tiny sizes (64x96 canvas, two videos per split, one speed
-case, two training steps of the smallest GoalNet (no ASPP, attention gates or norms), a handful
-of validation and test windows), compiled without XLA's backend optimisations, in 1-2 minutes
-on 2 CPU cores: the CI smoke test.
+``--quick`` runs the same code at tiny sizes (the demo's 32x64 canvas, two videos per split,
+one speed case and two training steps of the smallest GoalNet (no ASPP, attention gates or
+norms), a handful of validation and test windows), compiled without XLA's backend
+optimisations, in 1-2 minutes on 2 CPU cores: the CI smoke test.
 
 One module per job: ``plan`` (what a run measures and at which sizes), ``results`` (the
 sections' record, its JSON and Markdown files), ``environment``, ``speed``, ``data``,
