@@ -11,7 +11,7 @@ import pytest
 from goalnet_jax import checkpoints, evaluate, predict
 from tests.conftest import REPO_ROOT
 
-pytestmark = pytest.mark.optimized_xla  # best of 20 with TTST on 24 real windows
+pytestmark = pytest.mark.optimized_xla  # best of 20 with TTST on 16 real windows
 
 RELEASED = REPO_ROOT / 'checkpoints' / 'jaad_trajectory_only'
 
