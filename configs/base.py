@@ -26,8 +26,10 @@ Keys:
   init.trunk_weights: ConvNeXt-T weights for scene='features' (converted torchvision file).
   train.batch_size: global windows per step; train.grad_accum_steps: steps per update.
   train.learning_rate / warmup_steps / grad_clip_norm (0: off) / loss_scale (x1000 in SPEC §5).
-  train.lr_decay_steps / lr_decay_factor: multiply the learning rate by the factor at each of
-    these optimizer updates (step decay; none by default).
+  train.lr_schedule: after the warm-up, 'step' (train.lr_decay_steps / lr_decay_factor:
+    multiply the learning rate by the factor at each of these optimizer updates; none by
+    default) or 'cosine' (a half cosine from the learning rate down to train.cosine_end_factor
+    times it at update train.cosine_decay_steps, counted from 0 with the warm-up; constant after).
   train.plateau_*: ReduceLROnPlateau on the validation loss (factor, patience, min lr, rtol).
   train.num_epochs / num_train_steps (-1: epochs decide): how long to train.
   train.log_every / checkpoint_every: in steps; train.max_to_keep: periodic checkpoints kept.
@@ -39,9 +41,13 @@ Keys:
     ``evaluate --split val --subset N --subset-seed S`` on those weights). The K decodes run
     train.score_decode_chunk goals per trajectory-decoder call (``predict --decode-chunk``;
     a divisor of score_samples): all 20 at once need ~17 GiB at 480x288 and batch 8.
+  train.ema_decay: 0 (off) or the decay of an exponential moving average of the parameters,
+    updated every step (optax.ema, debiased). Every validation and score then also runs on the
+    averaged weights, logged with an ``ema_`` prefix.
   train.best_metric: what ranks the weights kept in workdir/best/ (lowest wins): 'cmse' (the
     deterministic validation C_MSE, every validation) or 'score_cmse' (the best-of-20 score,
-    only at the steps that score; needs score_every > 0).
+    only at the steps that score; needs score_every > 0); 'ema_cmse' / 'ema_score_cmse' rank
+    and keep the averaged weights (need ema_decay > 0).
   train.eval_batch_size / async_checkpointing.
   bbox.*: the bbox stage (SPEC §5): Adam ``learning_rate``, ``batch_size``, ``num_epochs``,
     SmoothL1 ``smooth_l1_beta``, early dropout from ``dropout_p0`` to 0 over ``dropout_epochs``
@@ -105,8 +111,11 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.grad_accum_steps = 8
   config.train.learning_rate = 1e-4
   config.train.warmup_steps = 0
+  config.train.lr_schedule = 'step'
   config.train.lr_decay_steps = ()
   config.train.lr_decay_factor = 0.2
+  config.train.cosine_decay_steps = 0
+  config.train.cosine_end_factor = 0.0
   config.train.grad_clip_norm = 0.0
   config.train.loss_scale = 1000.0
   config.train.plateau_factor = 0.2
@@ -123,6 +132,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.score_seed = 0
   config.train.score_samples = 20
   config.train.score_decode_chunk = 4
+  config.train.ema_decay = 0.0
   config.train.best_metric = 'cmse'
   config.train.max_to_keep = 2
   config.train.eval_batch_size = 8

@@ -11,7 +11,8 @@ loss = (BCE(goal) + BCE(trajectory)) * ``train.loss_scale``, Adam (optionally cl
 warmed up, accumulated over ``train.grad_accum_steps`` with optax.MultiSteps), multiplied by
 the scale of a ReduceLROnPlateau (optax.contrib.reduce_on_plateau) that is stepped once per
 epoch with the validation loss. The ConvNeXt trunk is frozen: it gets ``set_to_zero`` updates
-and no optimizer state.
+and no optimizer state. With ``train.ema_decay`` the state also carries a moving average of the
+parameters (optax.ema), validated and scored next to the trained weights.
 
 Resuming: the periodic checkpoint stores the whole training state (parameters, optimizer and
 plateau state, step and PRNG key) and the epoch and position in it; the epoch's batch order is
@@ -54,8 +55,10 @@ NUM_FUTURE = 45
 FROZEN = 'frozen'
 TRAINABLE = 'trainable'
 FROZEN_MODULES = ('trunk',)
-# What may rank workdir/best/ (train.best_metric): deterministic validation or the score.
-BEST_METRICS = ('cmse', 'score_cmse')
+# What may rank workdir/best/ (train.best_metric): deterministic validation or the score, of
+# the trained weights or of their moving average.
+EMA_PREFIX = 'ema_'
+BEST_METRICS = ('cmse', 'score_cmse', EMA_PREFIX + 'cmse', EMA_PREFIX + 'score_cmse')
 
 
 @flax.struct.dataclass
@@ -69,6 +72,8 @@ class TrainState:
     opt_state: optimizer state (no entries for the frozen trunk).
     plateau_state: optax.contrib.reduce_on_plateau state; its ``scale`` multiplies updates.
     rng: PRNG key (raw uint32) for dropout-like randomness in the model.
+    ema: optax.EmaState of the parameters' moving average (``train.ema_decay``), None if off;
+      ``averaged_params`` gives the debiased average.
   """
   step: jax.Array
   params: Any
@@ -76,6 +81,7 @@ class TrainState:
   opt_state: Any
   plateau_state: Any
   rng: jax.Array
+  ema: Any = None
 
 
 # ----------------------------------------------------------------------------------- geometry
@@ -134,13 +140,26 @@ def scene_input(batch: dict[str, jax.Array], with_scene: bool) -> jax.Array | No
 
 
 def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
-  """Linear warm-up over ``train.warmup_steps`` optimizer updates, then constant, times
-  ``train.lr_decay_factor`` at each of ``train.lr_decay_steps`` (updates)."""
+  """Linear warm-up over ``train.warmup_steps`` optimizer updates, then ``train.lr_schedule``:
+  'step' (constant, times ``train.lr_decay_factor`` at each of ``train.lr_decay_steps``) or
+  'cosine' (down to ``train.cosine_end_factor`` times the rate at ``train.cosine_decay_steps``)."""
   lr = config.train.learning_rate
-  if config.train.warmup_steps <= 0:
+  warmup_steps = config.train.warmup_steps
+  if config.train.lr_schedule == 'cosine':
+    if config.train.cosine_decay_steps <= warmup_steps:
+      raise TrainingError(f'train.cosine_decay_steps ({config.train.cosine_decay_steps}) must '
+                          f'exceed train.warmup_steps ({warmup_steps})')
+    return optax.warmup_cosine_decay_schedule(
+        init_value=lr / warmup_steps if warmup_steps > 0 else lr, peak_value=lr,
+        warmup_steps=max(warmup_steps, 0), decay_steps=config.train.cosine_decay_steps,
+        end_value=lr * config.train.cosine_end_factor)
+  if config.train.lr_schedule != 'step':
+    raise TrainingError(f"train.lr_schedule: {config.train.lr_schedule!r} is not 'step' or "
+                        "'cosine'")
+  if warmup_steps <= 0:
     warmup = optax.constant_schedule(lr)
   else:
-    warmup = optax.linear_schedule(lr / config.train.warmup_steps, lr, config.train.warmup_steps)
+    warmup = optax.linear_schedule(lr / warmup_steps, lr, warmup_steps)
   boundaries = tuple(config.train.get('lr_decay_steps', ()))
   if not boundaries:
     return warmup
@@ -165,6 +184,28 @@ def make_optimizer(config: ml_collections.ConfigDict) -> optax.GradientTransform
   if config.train.grad_accum_steps > 1:
     inner = optax.MultiSteps(inner, every_k_schedule=config.train.grad_accum_steps)
   return optax.multi_transform({TRAINABLE: inner, FROZEN: optax.set_to_zero()}, param_labels)
+
+
+def make_ema(config: ml_collections.ConfigDict) -> optax.GradientTransformation | None:
+  """The parameters' moving average (optax.ema, debiased), None when ``train.ema_decay`` is 0."""
+  decay = config.train.ema_decay
+  if decay == 0:
+    return None
+  if not 0 < decay < 1:
+    raise TrainingError(f'train.ema_decay: {decay} is not 0 (off) or in (0, 1)')
+  return optax.ema(decay, debias=True)
+
+
+def averaged_params(config: ml_collections.ConfigDict, state: TrainState) -> Any:
+  """The debiased moving average of the parameters (``train.ema_decay`` > 0)."""
+  if state.ema is None:
+    raise TrainingError('train.ema_decay is 0: there is no moving average of the parameters')
+  return _bias_correction(state.ema.ema, jnp.float32(config.train.ema_decay), state.ema.count)
+
+
+# One program for all the parameters (eagerly it would be one dispatch per array); the average
+# keeps the parameters' (replicated) placement.
+_bias_correction = jax.jit(optax.tree.bias_correction)
 
 
 def make_plateau(config: ml_collections.ConfigDict) -> optax.GradientTransformationExtraArgs:
@@ -225,12 +266,13 @@ def create_train_state(config: ml_collections.ConfigDict, model, mesh,
     model_state = parallel.replicate({k: v for k, v in variables.items() if k != 'params'}, mesh)
     rng = parallel.replicate(jax.random.split(jax.random.PRNGKey(config.seed))[1], mesh)
   params = parallel.replicate(load_trunk_weights(config, params), mesh)
-  tx, plateau = make_optimizer(config), make_plateau(config)
-  opt_state, plateau_state = jax.jit(
-      lambda p: (tx.init(p), plateau.init(p)), out_shardings=parallel.replicated(mesh))(params)
+  tx, plateau, ema = make_optimizer(config), make_plateau(config), make_ema(config)
+  opt_state, plateau_state, ema_state = jax.jit(
+      lambda p: (tx.init(p), plateau.init(p), ema.init(p) if ema else None),
+      out_shardings=parallel.replicated(mesh))(params)
   return TrainState(step=parallel.replicate(jnp.zeros((), jnp.int32), mesh), params=params,
                     model_state=model_state, opt_state=opt_state, plateau_state=plateau_state,
-                    rng=rng)
+                    rng=rng, ema=ema_state)
 
 
 def init_fn(model, height: int, width: int, with_scene: bool
@@ -315,9 +357,12 @@ def train_step(state: TrainState, batch: dict[str, jax.Array], *, model,
   updates, opt_state = tx.update(grads, state.opt_state, state.params)
   updates = jax.tree.map(lambda u: u * state.plateau_state.scale.astype(u.dtype), updates)
   params = optax.apply_updates(state.params, updates)
+  ema_state = state.ema
+  if ema_state is not None:
+    _, ema_state = make_ema(config).update(params, ema_state)
   new_state = state.replace(step=state.step + 1, params=params,
                             model_state=flax.core.unfreeze(new_model_state),
-                            opt_state=opt_state, rng=rng)
+                            opt_state=opt_state, rng=rng, ema=ema_state)
   return new_state, {'loss': loss, 'grad_norm': optax.tree.norm(grads)}
 
 
@@ -468,8 +513,8 @@ def score_batches(config: ml_collections.ConfigDict) -> list[dict]:
       with_scene=config.model.scene != 'none', records=records))
 
 
-def score(state: TrainState, model, config: ml_collections.ConfigDict, batches: list[dict]
-          ) -> dict[str, float]:
+def score(variables: dict[str, Any], model, config: ml_collections.ConfigDict,
+          batches: list[dict]) -> dict[str, float]:
   """Best of ``train.score_samples`` with TTST on the seeded subset, as the benchmark scores.
 
   The numbers equal ``python -m goalnet_jax.evaluate --checkpoint W --split <eval_split>
@@ -481,8 +526,8 @@ def score(state: TrainState, model, config: ml_collections.ConfigDict, batches: 
   from goalnet_jax import evaluate as evaluate_lib
   from goalnet_jax import predict
   # Each process predicts the whole subset from the replicated training weights as they lie
-  # (a copy to one device would be another input placement, so another compile).
-  variables = model_variables(state)
+  # (``model_variables``; a copy to one device would be another input placement, so another
+  # compile).
   canvas = canvas_size(config)
 
   def predict_batch(batch, num_samples, ttst, salt):
@@ -529,8 +574,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   best_metric = config.train.best_metric
   if best_metric not in BEST_METRICS:
     raise TrainingError(f'train.best_metric: {best_metric!r} is not one of {BEST_METRICS}')
-  if best_metric == 'score_cmse' and config.train.score_every <= 0:
-    raise TrainingError("train.best_metric 'score_cmse' needs train.score_every > 0")
+  if best_metric.endswith('score_cmse') and config.train.score_every <= 0:
+    raise TrainingError(f'train.best_metric {best_metric!r} needs train.score_every > 0')
+  averaging = make_ema(config) is not None
+  if best_metric.startswith(EMA_PREFIX) and not averaging:
+    raise TrainingError(f'train.best_metric {best_metric!r} needs train.ema_decay > 0')
   best_dir = workdir / checkpoints.BEST_DIR
   if best_dir.exists() and any(best_dir.iterdir()):
     # Weights ranked by one metric cannot be compared with another's (folders written before
@@ -557,7 +605,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
   epoch, position, last_metrics, train_seconds = 0, 0, {}, 0.0
   if periodic.latest_step() is not None:
-    state, meta = checkpoints.restore(periodic, periodic.latest_step(), 'state', state)
+    try:
+      state, meta = checkpoints.restore(periodic, periodic.latest_step(), 'state', state)
+    except ValueError as e:
+      raise TrainingError(
+          f'{workdir / checkpoints.PERIODIC_DIR}: its training state is not the one this config '
+          'builds (another model, or train.ema_decay switched on or off since it was saved): '
+          f'resume with the config it was trained with, or train in a new workdir ({e})') from e
     epoch, position, last_metrics = meta['epoch'], meta['position'], meta['metrics']
     train_seconds = meta.get('train_seconds', 0.0)
   step = int(state.step)
@@ -583,12 +637,23 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                       'train_seconds': train_time()})
 
   def validate() -> dict[str, float]:
-    """Validation (and the benchmark score when due) with the train clock stopped."""
+    """Validation (and the benchmark score when due) with the train clock stopped, of the
+    trained weights and, with ``train.ema_decay``, of their average (``ema_`` metrics)."""
     nonlocal train_seconds, clock
     train_seconds = train_time()
-    metrics = evaluate(state, eval_fn, config, mesh)
-    if scoring and step % config.train.score_every == 0:
-      metrics |= score(state, model, config, scored)
+    due = scoring and step % config.train.score_every == 0
+
+    def metrics_of(weights: TrainState) -> dict[str, float]:
+      metrics = evaluate(weights, eval_fn, config, mesh)
+      if due:
+        metrics |= score(model_variables(weights), model, config, scored)
+      return metrics
+
+    metrics = metrics_of(state)
+    if averaging:
+      averaged = metrics_of(state.replace(params=averaged_params(config, state)))
+      # Constant velocity's figures are the same windows' again.
+      metrics |= {EMA_PREFIX + k: v for k, v in averaged.items() if 'cv_' not in k}
     clock = time.perf_counter()
     return metrics
 
@@ -600,7 +665,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
       tqdm.write(f'epoch {epoch + 1}, step {step}: ' + ', '.join(
           f'{k} {v:.4g}' for k, v in metrics.items()))
     if best_metric in metrics and step not in best.all_steps():
-      checkpoints.save(best, step, 'variables', model_variables(state),
+      params = averaged_params(config, state) if best_metric.startswith(EMA_PREFIX) else None
+      checkpoints.save(best, step, 'variables', model_variables(state, params),
                        {'epoch': epoch, 'metrics': metrics, 'ranked_by': best_metric},
                        metrics={best_metric: metrics[best_metric]})
 
@@ -669,9 +735,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   return last_metrics
 
 
-def model_variables(state: TrainState) -> dict[str, Any]:
-  """The variables ``model.apply`` takes: params and the other collections."""
-  return {'params': state.params, **state.model_state}
+def model_variables(state: TrainState, params: Any | None = None) -> dict[str, Any]:
+  """The variables ``model.apply`` takes: ``params`` (default: the state's) and the other
+  collections."""
+  return {'params': state.params if params is None else params, **state.model_state}
 
 
 # ------------------------------------------------------------------------------------- CLI

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ast
 import json
+import shutil
 import subprocess
 import sys
 
@@ -212,14 +213,60 @@ def test_best_folder_ranked_by_another_metric_is_an_error(data_dir, tmp_path):
 
 
 @pytest.mark.parametrize('metric, score_every, message', [
-    ('val_loss', 5, r"train.best_metric: 'val_loss' is not one of \('cmse', 'score_cmse'\)"),
-    ('score_cmse', 0, r"'score_cmse' needs train.score_every > 0")])
+    ('val_loss', 5, r"train.best_metric: 'val_loss' is not one of \('cmse', 'score_cmse', "),
+    ('score_cmse', 0, r"'score_cmse' needs train.score_every > 0"),
+    ('ema_cmse', 5, r"'ema_cmse' needs train.ema_decay > 0")])
 def test_best_metric_errors(data_dir, tmp_path, metric, score_every, message):
   config = small_config(data_dir)
   config.train.best_metric = metric
   config.train.score_every = score_every
   with pytest.raises(train.TrainingError, match=message):
     train.train_and_evaluate(config, tmp_path / 'run')
+
+
+def test_moving_average_is_validated_kept_and_resumed_exactly(data_dir, tmp_path, monkeypatch):
+  config = small_config(data_dir)
+  config.train.ema_decay = 0.5
+  config.train.best_metric = 'ema_cmse'
+  config.train.eval_every = 5
+  config.train.checkpoint_every = 5
+  config.train.num_train_steps = 10
+  full = train.train_and_evaluate(config, tmp_path / 'full')
+  with monkeypatch.context() as m:
+    _interrupt_after(m, 7)
+    with pytest.raises(_Interrupted):
+      train.train_and_evaluate(config, tmp_path / 'resumed')
+  assert train.train_and_evaluate(config, tmp_path / 'resumed') == full
+  read = lambda workdir: [json.loads(l) for l in (workdir / 'metrics.jsonl').read_text(
+      ).splitlines() if 'cmse' in l]
+  lines = read(tmp_path / 'full')
+  assert [l['step'] for l in lines] == [5, 10]
+  assert [l['step'] for l in read(tmp_path / 'resumed')][-1] == 10
+  for line in lines:
+    # The average is other weights than the trained ones, scored on the same windows.
+    assert line['ema_cmse'] != line['cmse'] and np.isfinite(line['ema_val_loss'])
+    assert not any(k.startswith('ema_cv_') for k in line)
+  # best/ holds the average of the step with the lowest ema_cmse: the debiased optax.ema of
+  # the parameters after each step, restored with the rest of that step's training state.
+  best_step = min(lines, key=lambda l: l['ema_cmse'])['step']
+  mesh = parallel.make_mesh()
+  model = checkpoints.model_from_config(config)
+  with checkpoints.manager(tmp_path / 'full' / checkpoints.PERIODIC_DIR, max_to_keep=None) as m:
+    state, _ = checkpoints.restore(m, best_step, 'state',
+                                   train.create_train_state(config, model, mesh))
+  assert int(state.ema.count) == best_step
+  _, kept, _ = checkpoints.load_for_inference(tmp_path / 'full')
+  jax.tree.map(np.testing.assert_array_equal, kept['params'],
+               jax.device_get(train.averaged_params(config, state)))
+  jax.tree.map(lambda a, b: np.testing.assert_raises(AssertionError,
+                                                     np.testing.assert_array_equal, a, b),
+               kept['params'], jax.device_get(state.params))
+  # Its training state holds the average: a run without one cannot resume it.
+  shutil.rmtree(tmp_path / 'resumed' / checkpoints.BEST_DIR)
+  config.train.ema_decay = 0.0
+  config.train.best_metric = 'cmse'
+  with pytest.raises(train.TrainingError, match='ema_decay switched on or off'):
+    train.train_and_evaluate(config, tmp_path / 'resumed')
 
 
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
@@ -275,6 +322,26 @@ def test_learning_rate_warms_up_then_steps_down(data_dir):
   got = [float(schedule(step)) for step in (0, 9, 10, 29, 30, 49, 50, 1000)]
   np.testing.assert_allclose(got, [1e-4, 9.1e-4, 1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4],
                              rtol=1e-6)
+
+
+def test_cosine_schedule_warms_up_then_decays_to_its_end(data_dir):
+  config = small_config(data_dir)
+  config.train.learning_rate = 1e-3
+  config.train.warmup_steps = 10
+  config.train.lr_schedule = 'cosine'
+  config.train.cosine_decay_steps = 110
+  config.train.cosine_end_factor = 0.1
+  schedule = train.learning_rate_schedule(config)
+  got = [float(schedule(step)) for step in (0, 9, 10, 60, 110, 1000)]
+  # The warm-up is the step schedule's; halfway through the cosine the rate is the mean of its
+  # ends, and it stays at the end.
+  np.testing.assert_allclose(got, [1e-4, 9.1e-4, 1e-3, 5.5e-4, 1e-4, 1e-4], rtol=1e-5)
+  config.train.cosine_decay_steps = 10
+  with pytest.raises(train.TrainingError, match='cosine_decay_steps .10. must exceed'):
+    train.learning_rate_schedule(config)
+  config.train.lr_schedule = 'linear'
+  with pytest.raises(train.TrainingError, match="lr_schedule: 'linear' is not"):
+    train.learning_rate_schedule(config)
 
 
 def test_frozen_trunk_has_no_optimizer_state(data_dir):
