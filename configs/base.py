@@ -24,6 +24,9 @@ Keys:
     'subpixel' (centred on the exact point).
   model.*: the fields of ``goalnet_jax.models.GoalNet``; model.dtype is 'float32' or 'bfloat16'.
   init.trunk_weights: ConvNeXt-T weights for scene='features' (converted torchvision file).
+  init.checkpoint: a trained run (workdir, its best/ or checkpoints/, or a step folder) whose
+    model variables start a new run instead of the seeded initialisation, e.g. at another
+    data.scale (progressive resolution); the optimizer starts afresh. Resuming ignores it.
   train.batch_size: global windows per step; train.grad_accum_steps: steps per update.
   train.learning_rate / warmup_steps / grad_clip_norm (0: off) / loss_scale (x1000 in SPEC §5).
   train.lr_schedule: after the warm-up, 'step' (train.lr_decay_steps / lr_decay_factor:
@@ -105,6 +108,7 @@ def get_config() -> ml_collections.ConfigDict:
 
   config.init = ml_collections.ConfigDict()
   config.init.trunk_weights = ''
+  config.init.checkpoint = ''
 
   config.train = ml_collections.ConfigDict()
   config.train.batch_size = 1

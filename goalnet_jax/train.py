@@ -35,6 +35,7 @@ import flax
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 import optax
 from tqdm import tqdm
 
@@ -247,6 +248,34 @@ def load_trunk_weights(config: ml_collections.ConfigDict, params: Any) -> Any:
   from goalnet_jax import convert
   trunk = convert.load_trunk(config.init.trunk_weights)
   return {**params, 'trunk': trunk}
+
+
+def start_from_checkpoint(config: ml_collections.ConfigDict, state: TrainState, mesh
+                          ) -> TrainState:
+  """``state`` with the model variables of the trained run ``init.checkpoint`` instead of the
+  seeded ones; the optimizer, schedule and moving average start afresh.
+
+  The layers hold no canvas size, so weights trained at one ``data.scale`` continue at another
+  (progressive resolution); any other difference of the model is an error naming a parameter.
+  """
+  source = config.init.checkpoint
+  try:
+    _, variables, _ = checkpoints.load_for_inference(source)
+  except checkpoints.CheckpointError as e:
+    raise TrainingError(f'init.checkpoint: {e}') from e
+  current = model_variables(state)
+  shapes = lambda tree: {path: np.shape(leaf)
+                         for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+  got, want = shapes(variables), shapes(current)
+  for path in sorted(set(got) | set(want), key=str):
+    if got.get(path) != want.get(path):
+      name = jax.tree_util.keystr(path)
+      raise TrainingError(
+          f'init.checkpoint {source}: {name} is {got.get(path, "missing")} there and '
+          f'{want.get(path, "missing")} in this config\'s model (the same model.* is needed)')
+  variables = jax.tree.map(lambda v, c: np.asarray(v, c.dtype), variables, current)
+  return state.replace(params=parallel.replicate(variables.pop('params'), mesh),
+                       model_state=parallel.replicate(variables, mesh))
 
 
 def create_train_state(config: ml_collections.ConfigDict, model, mesh,
@@ -614,6 +643,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
           f'resume with the config it was trained with, or train in a new workdir ({e})') from e
     epoch, position, last_metrics = meta['epoch'], meta['position'], meta['metrics']
     train_seconds = meta.get('train_seconds', 0.0)
+  elif config.init.checkpoint:
+    state = start_from_checkpoint(config, state, mesh)
   step = int(state.step)
   last_saved = step
   total_steps = config.train.num_train_steps

@@ -139,6 +139,42 @@ def test_resume_continues_exactly(data_dir, two_epochs, tmp_path, monkeypatch):
   assert set(variables['params']) == {'encoder', 'goal_decoder', 'traj_decoder'}
 
 
+def test_a_run_starts_from_another_runs_weights_at_another_scale(data_dir, two_epochs):
+  trained_dir, _ = two_epochs
+  _, trained, _ = checkpoints.load_for_inference(trained_dir)
+  config = small_config(data_dir)
+  config.data.scale = 1 / 32  # progressive resolution: the same layers on a 64x64 canvas
+  config.init.checkpoint = str(trained_dir)
+  mesh = parallel.make_mesh()
+  fresh = train.create_train_state(config, checkpoints.model_from_config(config), mesh)
+  state = train.start_from_checkpoint(config, fresh, mesh)
+  jax.tree.map(np.testing.assert_array_equal, jax.device_get(state.params), trained['params'])
+  assert int(state.step) == 0 and state.opt_state is fresh.opt_state
+  # Another model is refused, naming a parameter it does not have.
+  config.model.aspp = True
+  other = train.create_train_state(config, checkpoints.model_from_config(config), mesh)
+  with pytest.raises(train.TrainingError,
+                     match=r"\['center'\]\['branch1'\]\['bias'\] is missing there and \(128,\)"):
+    train.start_from_checkpoint(config, other, mesh)
+  config.init.checkpoint = str(trained_dir / 'nowhere')
+  with pytest.raises(train.TrainingError, match='init.checkpoint: .*no such file'):
+    train.start_from_checkpoint(config, fresh, mesh)
+
+
+
+def test_training_from_a_checkpoint_starts_where_it_ended(data_dir, two_epochs, tmp_path):
+  trained_dir, _ = two_epochs
+  config = small_config(data_dir)
+  config.init.checkpoint = str(trained_dir)
+  config.train.num_train_steps = 1
+  train.train_and_evaluate(config, tmp_path / 'continued')
+  first_loss = lambda workdir: next(json.loads(l)['train_loss'] for l in (
+      workdir / 'metrics.jsonl').read_text().splitlines() if '"train_loss"' in l)
+  # The seeded run's first batch (same seed and epoch): on the seeded weights its loss is exactly
+  # the trained run's first; the trained weights lower it.
+  assert first_loss(tmp_path / 'continued') < first_loss(trained_dir) - 1
+
+
 def test_mid_epoch_validation_only_records(data_dir, two_epochs, tmp_path):
   plain_dir, _ = two_epochs
   config = two_epoch_config(data_dir)
