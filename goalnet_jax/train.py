@@ -411,11 +411,12 @@ def _deterministic_decode(module, obs_maps, goal_map, scene, *, height: int, wid
   return goal_logits, traj_logits, heatmaps.soft_argmax(pred_logits)
 
 
-def eval_step(state: TrainState, batch: dict[str, jax.Array], *, model,
+def eval_step(variables: dict[str, Any], batch: dict[str, jax.Array], *, model,
               config: ml_collections.ConfigDict) -> dict[str, jax.Array]:
   """Sums over the valid samples of a batch: loss, C_MSE, CF_MSE and the sample count.
 
   Args:
+    variables: the model's (``model_variables``): the trained weights or their average.
     batch: ``centers`` (B, 60, 2), ``boxes`` (B, 60, 4) original pixels, ``mask`` (B,)
       (False for padding and beyond ``data.max_eval_examples``), ``scene`` if used.
   """
@@ -423,7 +424,6 @@ def eval_step(state: TrainState, batch: dict[str, jax.Array], *, model,
   side = geometry.template_side(config.data.scale)
   obs_maps, goal_map, targets = render_batch(batch['centers'], config)
   scene = scene_input(batch, config.model.scene != 'none')
-  variables = {'params': state.params, **state.model_state}
   goal_logits, traj_logits, pred = model.apply(
       variables, obs_maps, goal_map, scene,
       method=functools.partial(_deterministic_decode, height=height, width=width, side=side))
@@ -452,7 +452,7 @@ def make_train_step(model, config: ml_collections.ConfigDict, mesh
 
 
 def make_eval_step(model, config: ml_collections.ConfigDict, mesh
-                   ) -> Callable[[TrainState, dict], dict]:
+                   ) -> Callable[[dict, dict], dict]:
   """``eval_step`` jitted like ``make_train_step``."""
   return _jitted(eval_step, model, ml_collections.FrozenConfigDict(config), mesh, False)
 
@@ -513,13 +513,13 @@ def batch_keys(config: ml_collections.ConfigDict, train: bool) -> tuple[str, ...
   return keys + (('scene',) if config.model.scene != 'none' else ())
 
 
-def evaluate(state: TrainState, eval_fn, config: ml_collections.ConfigDict, mesh
+def evaluate(variables: dict[str, Any], eval_fn, config: ml_collections.ConfigDict, mesh
              ) -> dict[str, float]:
   """Validation loss, C_MSE, CF_MSE (and the constant-velocity baseline's) over eval_split."""
   totals = None
   for batch in tqdm(eval_batches(config), desc='validate', leave=False,
                     disable=jax.process_index() != 0):
-    sums = eval_fn(state, parallel.global_batch(batch, mesh, batch_keys(config, train=False)))
+    sums = eval_fn(variables, parallel.global_batch(batch, mesh, batch_keys(config, train=False)))
     totals = sums if totals is None else jax.tree.map(jnp.add, totals, sums)
   if totals is None:
     raise TrainingError(f'split {config.data.eval_split!r} of {config.data.name!r} is empty')
@@ -674,15 +674,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     train_seconds = train_time()
     due = scoring and step % config.train.score_every == 0
 
-    def metrics_of(weights: TrainState) -> dict[str, float]:
-      metrics = evaluate(weights, eval_fn, config, mesh)
+    def metrics_of(variables: dict[str, Any]) -> dict[str, float]:
+      metrics = evaluate(variables, eval_fn, config, mesh)
       if due:
-        metrics |= score(model_variables(weights), model, config, scored)
+        metrics |= score(variables, model, config, scored)
       return metrics
 
-    metrics = metrics_of(state)
+    metrics = metrics_of(model_variables(state))
     if averaging:
-      averaged = metrics_of(state.replace(params=averaged_params(config, state)))
+      averaged = metrics_of(model_variables(state, averaged_params(config, state)))
       # Constant velocity's figures are the same windows' again.
       metrics |= {EMA_PREFIX + k: v for k, v in averaged.items() if 'cv_' not in k}
     clock = time.perf_counter()
