@@ -63,7 +63,9 @@ def test_chunked_decode_and_box_fallback(predictor):
                                None, jax.random.split(key, 3), num_samples=4, ttst=True,
                                rel_threshold=predictor.rel_threshold, scale=SCALE,
                                canvas=CANVAS, decode_chunk=2)
-  np.testing.assert_array_equal(whole['goals'], chunked['goals'])
+  # The goals are drawn before any decoding, so chunking cannot move them; the two programs may
+  # still round them differently (a fresh-clone CI run: 1 ulp of 911.63 px in 1 of 24 values).
+  np.testing.assert_allclose(whole['goals'], chunked['goals'], rtol=1e-6)
   np.testing.assert_allclose(whole['centers'], chunked['centers'], atol=1e-3)
   # Without a bbox module every box keeps the last observed size.
   size = np.asarray(chunked['boxes'][..., 2:] - chunked['boxes'][..., :2])
