@@ -554,9 +554,8 @@ def score(variables: dict[str, Any], model, config: ml_collections.ConfigDict,
   """
   from goalnet_jax import evaluate as evaluate_lib
   from goalnet_jax import predict
-  # Each process predicts the whole subset from the replicated training weights as they lie
-  # (``model_variables``; a copy to one device would be another input placement, so another
-  # compile).
+  # Each process predicts the whole subset from ``variables`` as the training state holds them,
+  # replicated (a copy to one device would be another input placement, so another compile).
   canvas = canvas_size(config)
 
   def predict_batch(batch, num_samples, ttst, salt):
