@@ -157,29 +157,10 @@ def train_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: i
   return fields
 
 
-def random_variables(module: Any, *args: jax.ShapeDtypeStruct) -> Any:
-  """Variables of ``module.init(rng, *args)`` drawn on the host (no compiled init).
-
-  Weights N(0, 0.02), biases 0, normalisation scales 1: speed does not depend on the values.
-  """
-  shapes = jax.eval_shape(module.init, jax.random.key(0), *args)
-  rng = np.random.default_rng(0)
-
-  def draw(path, leaf):
-    name = getattr(path[-1], 'key', '')
-    if name == 'bias':
-      return np.zeros(leaf.shape, leaf.dtype)
-    if name == 'scale':
-      return np.ones(leaf.shape, leaf.dtype)
-    return rng.normal(0, 0.02, leaf.shape).astype(leaf.dtype)
-
-  return jax.tree_util.tree_map_with_path(draw, shapes)
-
-
 def init_variables(model: models.GoalNet, canvas: tuple[int, int]) -> Any:
   maps = lambda c: _abstract((1, *canvas, c))
   scene = maps(3) if model.scene != 'none' else None
-  return random_variables(model, maps(models.OBSERVED_STEPS), maps(1), scene)
+  return models.random_variables(model, maps(models.OBSERVED_STEPS), maps(1), scene)
 
 
 def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: int,
@@ -196,7 +177,7 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   model = checkpoints.model_from_config(config)
   canvas = train.canvas_size(config)
   variables = init_variables(model, canvas)
-  bbox_variables = random_variables(models.BBoxWH(), _abstract((1, models.BBOX_IN)))
+  bbox_variables = models.random_variables(models.BBoxWH(), _abstract((1, models.BBOX_IN)))
   obs_boxes = jnp.asarray(synthetic_boxes(batch)[:, :models.OBSERVED_STEPS])
   scene = None if model.scene == 'none' else jnp.asarray(synthetic_scene(batch, canvas))
   fn = functools.partial(predict.predict_fn, model, num_samples=num_samples, ttst=ttst,

@@ -16,6 +16,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from goalnet_jax import heatmaps
 from goalnet_jax.layers import (ACTIVATIONS, DOWNSAMPLES, NORMS, ConvNormAct, activate,
@@ -436,3 +437,32 @@ def boxes_from_wh(centers: jax.Array, wh: jax.Array) -> jax.Array:
 def parameter_count(params: Any) -> int:
   """Number of scalars in a parameter tree (works on ``jax.eval_shape`` results)."""
   return sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(params))
+
+
+def random_variables(module: nn.Module, *args: Any, seed: int = 0,
+                     kernel_std: float | None = 0.02) -> Any:
+  """Variables of ``module.init(key, *args)`` filled with random values, without compiling init.
+
+  For tests and speed benchmarks: compiling the initialisers costs tens of seconds per model on
+  a small CPU, while ``jax.eval_shape`` only traces (``args`` may be abstract). Kernels ~ N(0,
+  kernel_std), or with ``kernel_std=None`` N(0, 1 / fan-in) (LeCun, flax's default for dense
+  kernels: without normalisation layers the activations then keep enough of their scale that
+  the outputs depend on the inputs and on the sampling seeds); other weights N(0, 0.02), norm
+  scales 1, biases 0, batch statistics mean 0 / variance 1.
+  """
+  rng = np.random.default_rng(seed)
+
+  def fill(path, leaf):
+    name = str(path[-1].key)
+    if path[0].key != 'params':
+      return np.full(leaf.shape, 1.0 if name == 'var' else 0.0, leaf.dtype)
+    if name in ('scale', 'bias'):
+      return np.full(leaf.shape, 1.0 if name == 'scale' else 0.0, leaf.dtype)
+    if kernel_std is None and leaf.ndim >= 2:  # a kernel: fan-in is every axis but the last
+      std = 1 / np.sqrt(np.prod(leaf.shape[:-1]))
+    else:
+      std = 0.02 if kernel_std is None else kernel_std
+    return (std * rng.standard_normal(leaf.shape)).astype(leaf.dtype)
+
+  shapes = jax.eval_shape(module.init, jax.random.key(0), *args)
+  return jax.tree_util.tree_map_with_path(fill, shapes)

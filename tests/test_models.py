@@ -13,7 +13,7 @@ import pytest
 
 from goalnet_jax import layers, models
 
-from helpers import random_variables
+from goalnet_jax.models import random_variables
 
 H, W = 64, 96  # the reference canvas
 N = 2

@@ -11,7 +11,7 @@ import pytest
 from data_prep import build as build_lib
 from goalnet_jax import geometry, heatmaps, input_pipeline, models, trunk_cache
 
-from helpers import random_variables
+from goalnet_jax.models import random_variables
 
 SCALE = 0.05  # canvas 64x96, trunk output 2x3
 
