@@ -17,6 +17,7 @@ A trained model to share (no optimizer state, no periodic checkpoints) is a work
 config.json, best/, bbox/ and metrics.jsonl::
 
   python -m goalnet_jax.checkpoints export WORKDIR DEST [--data-dir data/tfds]
+  python -m goalnet_jax.checkpoints export WORKDIR/checkpoints/STEP DEST   # another step's weights
 """
 
 from __future__ import annotations
@@ -160,8 +161,25 @@ def _read_only_manager(directory: pathlib.Path) -> ocp.CheckpointManager:
     orbax_logger.removeFilter(notice)
 
 
-def _restore_variables(directory: pathlib.Path, step: int | None) -> dict[str, Any]:
-  """Model variables from a best/ or bbox/ (``variables``) or checkpoints/ (``state``) folder."""
+def _model_folder(path: pathlib.Path, workdir: pathlib.Path
+                  ) -> tuple[pathlib.Path, int | None]:
+  """(checkpoint folder, step or None for its default) of the model variables ``path`` names:
+  a workdir (best/, else the latest periodic checkpoint), one of its folders or a step folder."""
+  step = None
+  if path.name.isdigit() and path != workdir:
+    path, step = path.parent, int(path.name)
+  if path == workdir:
+    best = workdir / BEST_DIR
+    path = best if best.exists() and any(best.iterdir()) else workdir / PERIODIC_DIR
+  if not path.exists():
+    raise CheckpointError(f'{path}: no checkpoints in this workdir')
+  return path, step
+
+
+def _restore_variables(directory: pathlib.Path, step: int | None, *, with_meta: bool = False
+                       ) -> Any:
+  """Model variables from a best/ or bbox/ (``variables``) or checkpoints/ (``state``) folder;
+  with ``with_meta``, (variables, step, meta)."""
   with _read_only_manager(directory) as mngr:
     if step is None:
       step = mngr.best_step() if directory.name != PERIODIC_DIR else mngr.latest_step()
@@ -169,10 +187,10 @@ def _restore_variables(directory: pathlib.Path, step: int | None) -> dict[str, A
     if step is None:
       raise CheckpointError(f'{directory}: no checkpoints')
     item_name = 'state' if directory.name == PERIODIC_DIR else 'variables'
-    item, _ = restore(mngr, step, item_name)
+    item, meta = restore(mngr, step, item_name)
   if item_name == 'state':
-    return {'params': item['params'], **item['model_state']}
-  return item
+    item = {'params': item['params'], **item['model_state']}
+  return (item, step, meta) if with_meta else item
 
 
 def load_for_inference(path: str | pathlib.Path
@@ -190,15 +208,7 @@ def load_for_inference(path: str | pathlib.Path
   config = load_config(workdir)
   # Before the restore below starts JAX's backend: the CPU convolutions for this canvas.
   xla_defaults.apply(geometry.padded_size(*config.data.image_size, config.data.scale))
-  step = None
-  if path.name.isdigit() and path != workdir:
-    path, step = path.parent, int(path.name)
-  if path == workdir:
-    best = workdir / BEST_DIR
-    path = best if best.exists() and any(best.iterdir()) else workdir / PERIODIC_DIR
-  if not path.exists():
-    raise CheckpointError(f'{path}: no checkpoints in this workdir')
-  variables = _restore_variables(path, step)
+  variables = _restore_variables(*_model_folder(path, workdir))
   bbox_dir = workdir / BBOX_DIR
   bbox_variables = (_restore_variables(bbox_dir, None)
                     if bbox_dir.exists() and any(bbox_dir.iterdir()) else None)
@@ -216,29 +226,37 @@ def latest_meta(directory: pathlib.Path) -> tuple[int, dict[str, Any]]:
   return step, meta
 
 
-def export_for_inference(workdir: str | pathlib.Path, dest: str | pathlib.Path, *,
+def export_for_inference(source: str | pathlib.Path, dest: str | pathlib.Path, *,
                          data_dir: str | None = None) -> pathlib.Path:
   """Writes the inference part of a training workdir (see the module docstring) to ``dest``.
 
-  The best model variables and the bbox variables keep their step numbers, metadata and
-  validation metrics; ``data_dir`` replaces the machine-specific ``config.data.data_dir``.
+  ``source`` is the workdir (its best/ model) or a checkpoint inside it, as
+  ``load_for_inference`` takes it: e.g. ``workdir/checkpoints/1000`` for the trained weights of
+  update 1,000 when best/ holds other weights (their moving average, or another step). The
+  model variables and the bbox variables keep their step numbers, metadata and validation
+  metrics, and best/ its ranking (weights from checkpoints/ were not ranked: unranked);
+  ``data_dir`` replaces the machine-specific ``config.data.data_dir``.
   """
-  workdir, dest = pathlib.Path(workdir), pathlib.Path(dest)
+  source, dest = pathlib.Path(source), pathlib.Path(dest)
   if dest.exists():
     raise CheckpointError(f'{dest}: already exists')
-  config, variables, bbox_variables = load_for_inference(workdir)
+  if not source.exists():
+    raise CheckpointError(f'{source}: no such file or directory')
+  workdir = _find_workdir(source)
+  config = load_config(workdir)
   if data_dir is not None:
     config.data.data_dir = data_dir
-  # (folder, variables, the metric train.py / train_bbox.py rank that folder by; best/ says
-  # which in its meta, 'cmse' before train.best_metric existed)
-  parts = [(BEST_DIR, variables, None)]
-  if bbox_variables is not None:
-    parts.append((BBOX_DIR, bbox_variables, 'val_loss'))
-  for name, item, best_metric in parts:
-    has_source = (workdir / name).exists() and any((workdir / name).iterdir())
-    step, meta = latest_meta(workdir / name) if has_source else (0, {})
-    best_metric = best_metric or meta.get('ranked_by', 'cmse')
-    metric = meta.get('metrics', {}).get(best_metric)
+  folder, step = _model_folder(source, workdir)
+  variables, step, meta = _restore_variables(folder, step, with_meta=True)
+  # (folder, variables, step, meta, the metric train.py / train_bbox.py rank that folder by;
+  # best/ says which in its meta, 'cmse' before train.best_metric existed)
+  ranking = None if folder.name == PERIODIC_DIR else meta.get('ranked_by', 'cmse')
+  parts = [(BEST_DIR, variables, step, meta, ranking)]
+  bbox_dir = workdir / BBOX_DIR
+  if bbox_dir.exists() and any(bbox_dir.iterdir()):
+    parts.append((BBOX_DIR, *_restore_variables(bbox_dir, None, with_meta=True), 'val_loss'))
+  for name, item, step, meta, best_metric in parts:
+    metric = meta.get('metrics', {}).get(best_metric) if best_metric else None
     ranked = metric is not None
     with manager(dest / name, max_to_keep=1, async_save=False,
                  best_metric=best_metric if ranked else None) as mngr:
@@ -255,7 +273,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    description='Checkpoint utilities.')
   commands = parser.add_subparsers(dest='command', required=True)
   export = commands.add_parser('export', help='copy the inference part of a training workdir')
-  export.add_argument('workdir')
+  export.add_argument('workdir', help='the run (its best/ model) or a checkpoint in it, e.g. '
+                      'WORKDIR/checkpoints/1000 (the trained weights of update 1,000)')
   export.add_argument('dest')
   export.add_argument('--data-dir', help='config.data.data_dir to write (default: unchanged)')
   args = parser.parse_args(argv)

@@ -10,6 +10,7 @@ import stat
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+import pytest
 
 from goalnet_jax import checkpoints
 from helpers import make_workdir
@@ -48,6 +49,32 @@ def test_export_keeps_the_ranking_of_a_score_ranked_best(tmp_path):
   with checkpoints.manager(dest / checkpoints.BEST_DIR, max_to_keep=1,
                            best_metric='score_cmse', async_save=False) as mngr:
     assert mngr.best_step() == 7
+
+
+def test_export_of_a_periodic_checkpoint_ships_that_steps_trained_weights(tmp_path):
+  # E.g. the trained weights at the end of a decay when best/ keeps their moving average.
+  source = make_workdir(tmp_path / 'run')
+  _, best, bbox = checkpoints.load_for_inference(source)
+  trained = {step: jax.tree.map(lambda x, s=step: x + s, best) for step in (20, 30)}
+  meta = {step: {'epoch': 0, 'position': step, 'metrics': {'score_cmse': 100.0 - step}}
+          for step in (20, 30)}
+  with checkpoints.manager(source / checkpoints.PERIODIC_DIR, max_to_keep=2,
+                           async_save=False) as mngr:
+    for step in (20, 30):
+      state = {'params': trained[step]['params'], 'model_state': {}, 'step': step}
+      checkpoints.save(mngr, step, 'state', state, meta[step])
+  dest = tmp_path / 'model'
+  assert checkpoints.main(['export', str(source / checkpoints.PERIODIC_DIR / '20'),
+                           str(dest)]) == 0
+  _, variables, exported_bbox = checkpoints.load_for_inference(dest)
+  jax.tree.map(np.testing.assert_array_equal, (variables, exported_bbox), (trained[20], bbox))
+  assert checkpoints.latest_meta(dest / checkpoints.BEST_DIR) == (20, meta[20])
+  # Without a step: the latest.
+  checkpoints.export_for_inference(source / checkpoints.PERIODIC_DIR, tmp_path / 'latest')
+  jax.tree.map(np.testing.assert_array_equal,
+               checkpoints.load_for_inference(tmp_path / 'latest')[1], trained[30])
+  with pytest.raises(checkpoints.CheckpointError, match='no such file'):
+    checkpoints.export_for_inference(source / checkpoints.PERIODIC_DIR / '40', tmp_path / 'x')
 
 
 def test_loading_a_read_only_checkpoint_logs_no_orbax_warnings(tmp_path, caplog, capfd):
