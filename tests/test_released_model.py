@@ -54,3 +54,20 @@ def test_predict_cli_on_a_walking_track(tmp_path):
   assert future.shape == (20, 45, 4) and np.isfinite(future).all()
   # Boxes stay where a pedestrian walking right at 6 px per frame could be in 1.5 s.
   assert np.abs(future[:, -1, 0] - boxes[-1][0]).max() < 600
+
+
+def test_the_anneal_stage_config_starts_from_the_first_stage_model():
+  from configs import jaad_cpu_anneal
+  from goalnet_jax import train
+  config = jaad_cpu_anneal.get_config()
+  first, variables, _ = checkpoints.load_for_inference(REPO_ROOT / config.init.checkpoint)
+  assert checkpoints.model_from_config(first) == checkpoints.model_from_config(config)
+  assert first.data.scale == config.data.scale
+  _, shipped, _ = checkpoints.load_for_inference(RELEASED)
+  assert jax.tree.structure(variables) == jax.tree.structure(shipped)
+  schedule = train.learning_rate_schedule(config)
+  np.testing.assert_allclose([schedule(s) for s in (0, 100, 550, 1000)],
+                             [2e-6, 2e-4, 1e-4, 0.0], rtol=1e-5, atol=1e-12)
+  # The shipped model is that run's last update, annealed to 0.
+  step, meta = checkpoints.latest_meta(RELEASED / checkpoints.BEST_DIR)
+  assert step == config.train.num_train_steps and meta['metrics']['lr'] == 0.0

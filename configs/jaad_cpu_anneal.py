@@ -1,0 +1,37 @@
+"""The second stage of the shipped JAAD model: ``jaad_cpu``'s weights, annealed to lr 0.
+
+Starts from the weights of a ``jaad_cpu`` run (``init.checkpoint``; by default the one shipped
+in ``checkpoints/jaad_trajectory_only_40k``: 40,000 windows, update 5,000, where the step
+schedule holds lr 2e-4) with a fresh Adam, warms up over 100 updates to that run's 2e-4 and
+decays it on a half cosine to 0 over 1,000 updates (8,000 windows, half an epoch), then
+validates and scores once. On the 300 seeded validation windows (best of 20 + TTST at 1e-4) this
+took C_MSE / CF_MSE from 192 / 326 to 139 / 248; at TTST 0.002 from 201 / 558 to 151 / 307, where
+the first run held at 2e-4 went to 216 / 641 over the same 8,000 windows (docs/results.md). A
+moving average of the weights (``train.ema_decay`` 0.999) scored 150 / 261 at 1e-4, so it is off.
+
+  python -m goalnet_jax.train --config configs/jaad_cpu_anneal.py --workdir workdir/anneal \\
+      --config.data.data_dir=data/tfds --config.stage=goalnet
+
+The bbox module learns from ground-truth boxes only, so the first stage's is reused as it is
+(or train it here with ``--config.stage=bbox``).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from configs import jaad_cpu
+
+
+def get_config() -> ml_collections.ConfigDict:
+  config = jaad_cpu.get_config()
+  config.init.checkpoint = 'checkpoints/jaad_trajectory_only_40k'
+  config.train.learning_rate = 2e-4
+  config.train.warmup_steps = 100
+  config.train.lr_schedule = 'cosine'
+  config.train.cosine_decay_steps = 1000
+  config.train.cosine_end_factor = 0.0
+  config.train.num_train_steps = 1000
+  config.train.eval_every = 1000
+  config.train.score_every = 1000
+  return config
