@@ -52,8 +52,15 @@ def test_predict_cli_on_a_walking_track(tmp_path):
                        str(out), '--batch-size', '8']) == 0  # the scoring test's program
   future = np.asarray(json.loads(out.read_text())['predictions'][0]['boxes'])
   assert future.shape == (20, 45, 4) and np.isfinite(future).all()
-  # Boxes stay where a pedestrian walking right at 6 px per frame could be in 1.5 s.
-  assert np.abs(future[:, -1, 0] - boxes[-1][0]).max() < 600
+  # Walking on at 6 px per frame puts the last box's x1 at 984 + 45 * 6 = 1254. The first future
+  # (the soft-argmax goal) lands near it, so does the best of the 20, and none leaves the image
+  # (the 40k and annealed models, seed 0: 269 / 297 px moved, the best within 1 / 11 px, x1 in
+  # 805-1678 for the annealed).
+  final_x1 = future[:, -1, 0]
+  walked_on = boxes[-1][0] + 45 * 6
+  assert abs(final_x1[0] - walked_on) < 100, final_x1[0]
+  assert np.abs(final_x1 - walked_on).min() < 50, final_x1
+  assert ((final_x1 >= 0) & (future[:, -1, 2] <= 1920)).all(), future[:, -1]
 
 
 def test_the_anneal_stage_config_starts_from_the_first_stage_model():
