@@ -170,7 +170,7 @@ def _model_folder(path: pathlib.Path, workdir: pathlib.Path
     path, step = path.parent, int(path.name)
   if path == workdir:
     best = workdir / BEST_DIR
-    path = best if best.exists() and any(best.iterdir()) else workdir / PERIODIC_DIR
+    path = best if _holds(best) else workdir / PERIODIC_DIR
   if not path.exists():
     raise CheckpointError(f'{path}: no checkpoints in this workdir')
   return path, step
@@ -211,7 +211,7 @@ def load_for_inference(path: str | pathlib.Path
   variables = _restore_variables(*_model_folder(path, workdir))
   bbox_dir = workdir / BBOX_DIR
   bbox_variables = (_restore_variables(bbox_dir, None)
-                    if bbox_dir.exists() and any(bbox_dir.iterdir()) else None)
+                    if _holds(bbox_dir) else None)
   return config, variables, bbox_variables
 
 
@@ -253,7 +253,7 @@ def export_for_inference(source: str | pathlib.Path, dest: str | pathlib.Path, *
   ranking = None if folder.name == PERIODIC_DIR else meta.get('ranked_by', 'cmse')
   parts = [(BEST_DIR, variables, step, meta, ranking)]
   bbox_dir = workdir / BBOX_DIR
-  if bbox_dir.exists() and any(bbox_dir.iterdir()):
+  if _holds(bbox_dir):
     parts.append((BBOX_DIR, *_restore_variables(bbox_dir, None, with_meta=True), 'val_loss'))
   for name, item, step, meta, best_metric in parts:
     metric = meta.get('metrics', {}).get(best_metric) if best_metric else None
