@@ -176,10 +176,10 @@ def _model_folder(path: pathlib.Path, workdir: pathlib.Path
   return path, step
 
 
-def _restore_variables(directory: pathlib.Path, step: int | None, *, with_meta: bool = False
-                       ) -> Any:
-  """Model variables from a best/ or bbox/ (``variables``) or checkpoints/ (``state``) folder;
-  with ``with_meta``, (variables, step, meta)."""
+def _restore_variables(directory: pathlib.Path, step: int | None
+                       ) -> tuple[dict[str, Any], int, dict[str, Any]]:
+  """(model variables, step, meta) from a best/ or bbox/ (``variables``) or checkpoints/
+  (``state``) folder; ``step`` None: the best step, else the latest."""
   with _read_only_manager(directory) as mngr:
     if step is None:
       step = mngr.best_step() if directory.name != PERIODIC_DIR else mngr.latest_step()
@@ -190,7 +190,7 @@ def _restore_variables(directory: pathlib.Path, step: int | None, *, with_meta: 
     item, meta = restore(mngr, step, item_name)
   if item_name == 'state':
     item = {'params': item['params'], **item['model_state']}
-  return (item, step, meta) if with_meta else item
+  return item, step, meta
 
 
 def load_for_inference(path: str | pathlib.Path
@@ -208,10 +208,9 @@ def load_for_inference(path: str | pathlib.Path
   config = load_config(workdir)
   # Before the restore below starts JAX's backend: the CPU convolutions for this canvas.
   xla_defaults.apply(geometry.padded_size(*config.data.image_size, config.data.scale))
-  variables = _restore_variables(*_model_folder(path, workdir))
+  variables, _, _ = _restore_variables(*_model_folder(path, workdir))
   bbox_dir = workdir / BBOX_DIR
-  bbox_variables = (_restore_variables(bbox_dir, None)
-                    if _holds(bbox_dir) else None)
+  bbox_variables = _restore_variables(bbox_dir, None)[0] if _holds(bbox_dir) else None
   return config, variables, bbox_variables
 
 
@@ -247,14 +246,14 @@ def export_for_inference(source: str | pathlib.Path, dest: str | pathlib.Path, *
   if data_dir is not None:
     config.data.data_dir = data_dir
   folder, step = _model_folder(source, workdir)
-  variables, step, meta = _restore_variables(folder, step, with_meta=True)
+  variables, step, meta = _restore_variables(folder, step)
   # (folder, variables, step, meta, the metric train.py / train_bbox.py rank that folder by;
   # best/ says which in its meta, 'cmse' before train.best_metric existed)
   ranking = None if folder.name == PERIODIC_DIR else meta.get('ranked_by', 'cmse')
   parts = [(BEST_DIR, variables, step, meta, ranking)]
   bbox_dir = workdir / BBOX_DIR
   if _holds(bbox_dir):
-    parts.append((BBOX_DIR, *_restore_variables(bbox_dir, None, with_meta=True), 'val_loss'))
+    parts.append((BBOX_DIR, *_restore_variables(bbox_dir, None), 'val_loss'))
   for name, item, step, meta, best_metric in parts:
     metric = meta.get('metrics', {}).get(best_metric) if best_metric else None
     ranked = metric is not None

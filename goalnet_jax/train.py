@@ -704,8 +704,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   try:
     while epoch < config.train.num_epochs and not out_of_steps():
       batches = itertools.islice(iter(train_batches(config, epoch)), position, None)
-      bar = tqdm(batches, desc=f'epoch {epoch + 1}/{config.train.num_epochs}',
-                 initial=position, total=epoch_steps, disable=jax.process_index() != 0, dynamic_ncols=True)
+      # With train.num_train_steps the run ends inside this epoch or a later one, not after
+      # train.num_epochs: the bar counts the updates this epoch will run.
+      if total_steps >= 0:
+        desc, bar_end = f'epoch {epoch + 1}, to update {total_steps}', min(
+            epoch_steps, position + total_steps - step)
+      else:
+        desc, bar_end = f'epoch {epoch + 1}/{config.train.num_epochs}', epoch_steps
+      bar = tqdm(batches, desc=desc, initial=position, total=bar_end,
+                 disable=jax.process_index() != 0, dynamic_ncols=True)
       loss_sum, loss_count, tick = 0.0, 0, train_time()
       for batch in bar:
         # Saving before a step (not after) never writes a step twice when the epoch ends here.
