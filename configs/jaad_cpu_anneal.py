@@ -8,6 +8,8 @@ validates and scores once. On the 300 seeded validation windows (best of 20 + TT
 took C_MSE / CF_MSE from 192 / 326 to 139 / 248; at TTST 0.002 from 201 / 558 to 151 / 307, where
 the first run held at 2e-4 went to 216 / 641 over the same 8,000 windows (docs/results.md). A
 moving average of the weights (``train.ema_decay`` 0.999) scored 150 / 261 at 1e-4, so it is off.
+Annealing twice as long (``train.cosine_decay_steps`` and ``train.num_train_steps`` 2000) scored
+141 / 241: no gain for 0.8 h more, so the anneal stays 1,000 updates.
 
   python -m goalnet_jax.train --config configs/jaad_cpu_anneal.py --workdir workdir/anneal \\
       --config.data.data_dir=data/tfds --config.stage=goalnet
