@@ -145,13 +145,20 @@ def kmeans(key: jax.Array, points: jax.Array, num_clusters: int, *,
   """
   m = points.shape[0]
   centres = points[jax.random.choice(key, m, (num_clusters,), replace=False)]
+  # Cluster-major: (C, M) distances and memberships, so that the arg-min runs over the C rows,
+  # which XLA:CPU vectorises across the M points; reducing an (M, C) array over its minor axis
+  # made each iteration ~6x slower (docs/performance.md). The distances are the same
+  # element-wise operations either way, and on TTST's integer pixel positions the member sums
+  # are exact in float32 whatever their order, so the centres do not change by a bit.
+  coords = points.T[None]  # (1, D, M)
+  cluster_ids = jnp.arange(num_clusters)[:, None]
 
   def step(state):
     iteration, centres, _ = state
-    dist = jnp.sum(jnp.square(points[:, None, :] - centres[None]), axis=-1)  # (M, C)
-    one_hot = jax.nn.one_hot(jnp.argmin(dist, axis=1), num_clusters, dtype=points.dtype)
-    counts = one_hot.sum(axis=0)[:, None]
-    means = (one_hot.T @ points) / jnp.maximum(counts, 1)
+    dist = jnp.sum(jnp.square(coords - centres[:, :, None]), axis=1)  # (C, M)
+    members = (jnp.argmin(dist, axis=0)[None] == cluster_ids).astype(points.dtype)  # (C, M)
+    counts = members.sum(axis=1, keepdims=True)
+    means = (members @ points) / jnp.maximum(counts, 1)
     new = jnp.where(counts > 0, means, centres)
     shift = jnp.sum(jnp.sqrt(jnp.sum(jnp.square(new - centres), axis=-1)))
     return iteration + 1, new, shift

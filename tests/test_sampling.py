@@ -56,6 +56,35 @@ def test_kmeans_recovers_separated_clusters():
   raise AssertionError('k-means never separated the three clusters')
 
 
+@jax.jit
+def _point_major_kmeans(points: jax.Array, centres: jax.Array) -> jax.Array:
+  """Textbook Lloyd's k-means: (M, C) distances, one-hot memberships, TTST's stopping rule."""
+
+  def step(state):
+    iteration, centres, _ = state
+    dist = jnp.sum(jnp.square(points[:, None, :] - centres[None]), axis=-1)
+    one_hot = jax.nn.one_hot(jnp.argmin(dist, axis=1), centres.shape[0], dtype=points.dtype)
+    counts = one_hot.sum(axis=0)[:, None]
+    new = jnp.where(counts > 0, (one_hot.T @ points) / jnp.maximum(counts, 1), centres)
+    return iteration + 1, new, jnp.sum(jnp.sqrt(jnp.sum(jnp.square(new - centres), axis=-1)))
+
+  def keep_going(state):
+    return (state[0] < sampling.KMEANS_MAX_ITER) & (jnp.square(state[2]) >= sampling.KMEANS_TOL)
+
+  return jax.lax.while_loop(keep_going, step, (0, centres, jnp.float32(jnp.inf)))[1]
+
+
+def test_kmeans_on_pixel_samples_equals_point_major_lloyd_to_the_bit():
+  # TTST clusters integer pixel positions: the cluster-major layout must give the very centres
+  # of the textbook (M, C) formulation, from the same initial centres.
+  logits = _blob_logits([[(20, 30), (60, 12), (75, 50)]], sigma=6.0)
+  key, init_key = jax.random.split(jax.random.key(3))
+  points = sampling.sample_pixels(key, jax.nn.sigmoid(logits[0]), 10_000, 1e-4)
+  start = points[jax.random.choice(init_key, 10_000, (19,), replace=False)]
+  np.testing.assert_array_equal(np.asarray(sampling.kmeans(init_key, points, 19)),
+                                np.asarray(_point_major_kmeans(points, start)))
+
+
 def test_kmeans_empty_cluster_keeps_centre():
   # Two distinct values, three clusters: one cluster ends empty, nothing becomes NaN.
   points = jnp.asarray([[0.0, 0.0]] * 5 + [[10.0, 0.0]] * 5)
