@@ -54,8 +54,8 @@ def test_predict_cli_on_a_walking_track(tmp_path):
   assert future.shape == (20, 45, 4) and np.isfinite(future).all()
   # Walking on at 6 px per frame puts the last box's x1 at 984 + 45 * 6 = 1254. The first future
   # (the soft-argmax goal) lands near it, so does the best of the 20, and none leaves the image
-  # (the 40k and annealed models, seed 0: 269 / 297 px moved, the best within 1 / 11 px, x1 in
-  # 805-1678 for the annealed).
+  # (seed 0; the 40k model, the one shipped before and the shipped one: 269 / 297 / 297 px moved,
+  # the best within 1 / 11 / 17 px; the shipped one's x1 in 665-1652).
   final_x1 = future[:, -1, 0]
   walked_on = boxes[-1][0] + 45 * 6
   assert abs(final_x1[0] - walked_on) < 100, final_x1[0]
@@ -63,13 +63,13 @@ def test_predict_cli_on_a_walking_track(tmp_path):
   assert ((final_x1 >= 0) & (future[:, -1, 2] <= 1920)).all(), future[:, -1]
 
 
-def test_the_anneal_stage_config_starts_from_the_first_stage_model():
+def test_the_anneal_stage_config_starts_from_the_continued_first_stage():
   from configs import jaad_cpu_anneal
   from goalnet_jax import train
   config = jaad_cpu_anneal.get_config()
-  first, variables, _ = checkpoints.load_for_inference(REPO_ROOT / config.init.checkpoint)
-  assert checkpoints.model_from_config(first) == checkpoints.model_from_config(config)
-  assert first.data.scale == config.data.scale
+  start, variables, _ = checkpoints.load_for_inference(REPO_ROOT / config.init.checkpoint)
+  assert checkpoints.model_from_config(start) == checkpoints.model_from_config(config)
+  assert start.data.scale == config.data.scale
   _, shipped, _ = checkpoints.load_for_inference(RELEASED)
   assert jax.tree.structure(variables) == jax.tree.structure(shipped)
   schedule = train.learning_rate_schedule(config)
@@ -78,3 +78,11 @@ def test_the_anneal_stage_config_starts_from_the_first_stage_model():
   # The shipped model is that run's last update, annealed to 0.
   step, meta = checkpoints.latest_meta(RELEASED / checkpoints.BEST_DIR)
   assert step == config.train.num_train_steps and meta['metrics']['lr'] == 0.0
+  # The start is update 2,000 of the first stage continued at a flat 2e-4.
+  step, meta = checkpoints.latest_meta(REPO_ROOT / config.init.checkpoint / checkpoints.BEST_DIR)
+  assert step == 2000 and meta['metrics']['lr'] == pytest.approx(2e-4)
+  assert start.init.checkpoint == 'checkpoints/jaad_trajectory_only_40k'
+  first = checkpoints.load_config(REPO_ROOT / start.init.checkpoint)
+  assert checkpoints.model_from_config(first) == checkpoints.model_from_config(start)
+  flat = train.learning_rate_schedule(start)
+  np.testing.assert_allclose([flat(s) for s in (100, 1000, 2000)], 2e-4, rtol=1e-5)
