@@ -10,6 +10,32 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from goalnet_jax import heatmaps
+
+
+@jax.custom_vjp
+def sigmoid_bce(logits: jax.Array, targets: jax.Array) -> jax.Array:
+  """Elementwise BCE-with-logits, ``max(x, 0) - x t + log1p(exp(-|x|))`` (torch's formula).
+
+  Equal to ``optax.sigmoid_binary_cross_entropy``; its own gradient, ``sigmoid(x) - t``, is one
+  pass over the maps where autodiff of the two log-sigmoids takes several (the loss's maps are
+  the largest arrays of a training step).
+  """
+  return (jnp.maximum(logits, 0.0) - logits * targets
+          + jnp.log1p(jnp.exp(-jnp.abs(logits))))
+
+
+def _sigmoid_bce_forward(logits, targets):
+  return sigmoid_bce(logits, targets), (logits, targets)
+
+
+def _sigmoid_bce_backward(residuals, cotangent):
+  logits, targets = residuals
+  return cotangent * (jax.nn.sigmoid(logits) - targets), -cotangent * logits
+
+
+sigmoid_bce.defvjp(_sigmoid_bce_forward, _sigmoid_bce_backward)
+
 
 def heatmap_bce_per_sample(logits: jax.Array, targets: jax.Array) -> jax.Array:
   """BCE-with-logits, mean over pixels and channels.
@@ -21,8 +47,7 @@ def heatmap_bce_per_sample(logits: jax.Array, targets: jax.Array) -> jax.Array:
   Returns:
     (N,) float32 mean loss of each sample.
   """
-  loss = optax.sigmoid_binary_cross_entropy(logits.astype(jnp.float32),
-                                            targets.astype(jnp.float32))
+  loss = sigmoid_bce(logits.astype(jnp.float32), targets.astype(jnp.float32))
   return loss.mean(axis=(1, 2, 3))
 
 
@@ -41,6 +66,20 @@ def goalnet_loss_per_sample(goal_logits: jax.Array, traj_logits: jax.Array,
   """
   return (heatmap_bce_per_sample(goal_logits, targets)
           + heatmap_bce_per_sample(traj_logits, targets)) * loss_scale
+
+
+def soft_argmax_mse_per_sample(logits: jax.Array, points: jax.Array) -> jax.Array:
+  """Squared distance from each channel's soft-argmax to its point, mean over the channels.
+
+  Args:
+    logits: (N, H, W, T) heatmap logits, one channel per step.
+    points: (N, T, 2) target points ``(x, y)`` in heatmap pixels.
+
+  Returns:
+    (N,) mean over the T steps of the squared Euclidean distance, in heatmap pixels squared.
+  """
+  error = heatmaps.soft_argmax(logits) - points.astype(jnp.float32)
+  return jnp.sum(error * error, axis=-1).mean(axis=-1)
 
 
 def smooth_l1_per_sample(pred: jax.Array, target: jax.Array, *, beta: float = 1.0) -> jax.Array:
