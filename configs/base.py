@@ -29,6 +29,8 @@ Keys:
     data.scale (progressive resolution); the optimizer starts afresh. Resuming ignores it.
   train.batch_size: global windows per step; train.grad_accum_steps: steps per update.
   train.learning_rate / warmup_steps / grad_clip_norm (0: off) / loss_scale (x1000 in SPEC §5).
+  train.goal_mean_loss_weight: 0 (the authors' loss) or the weight of a term added to it: the
+    squared distance in heatmap pixels from each goal-decoder step's soft-argmax to its centre.
   train.lr_schedule: after the warm-up, 'step' (train.lr_decay_steps / lr_decay_factor:
     multiply the learning rate by the factor at each of these optimizer updates; none by
     default) or 'cosine' (a half cosine from the learning rate down to train.cosine_end_factor
@@ -122,6 +124,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.train.cosine_end_factor = 0.0
   config.train.grad_clip_norm = 0.0
   config.train.loss_scale = 1000.0
+  config.train.goal_mean_loss_weight = 0.0
   config.train.plateau_factor = 0.2
   config.train.plateau_patience = 3
   config.train.plateau_min_lr = 1e-10

@@ -96,7 +96,11 @@ def train_loss(params: Any, state: TrainState, batch: dict[str, jax.Array], drop
 
   Heatmaps are rendered from ``batch['centers']`` (``render_batch``), the trajectory decoder is
   teacher-forced with the ground-truth goal, and the loss is (BCE(goal) + BCE(trajectory)) *
-  ``train.loss_scale``, averaged over the valid samples of ``batch['mask']``.
+  ``train.loss_scale``, averaged over the valid samples of ``batch['mask']``. A non-zero
+  ``train.goal_mean_loss_weight`` adds that weight times the squared distance (heatmap pixels)
+  from each goal-decoder step's soft-argmax to its future centre, mean over the 45 steps: the
+  soft-argmax is the mean of the map's softmax, which the one deterministic future reads, and
+  the squared error is what C_MSE scores (off by default: the authors' loss).
   """
   obs_maps, goal_map, targets = render_batch(batch['centers'], config)
   scene = scene_input(batch, config.model.scene != 'none')
@@ -106,6 +110,9 @@ def train_loss(params: Any, state: TrainState, batch: dict[str, jax.Array], drop
       mutable=list(state.model_state))
   per_sample = losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
                                               loss_scale=config.train.loss_scale)
+  if config.train.goal_mean_loss_weight:
+    per_sample += config.train.goal_mean_loss_weight * losses.soft_argmax_mse_per_sample(
+        goal_logits, batch['centers'][:, NUM_OBSERVED:])
   return losses.masked_mean(per_sample, batch['mask']), new_model_state
 
 
@@ -193,7 +200,7 @@ STEP_CONFIG = {
     'model': None,
     'train': ('learning_rate', 'warmup_steps', 'lr_schedule', 'lr_decay_steps',
               'lr_decay_factor', 'cosine_decay_steps', 'cosine_end_factor', 'grad_clip_norm',
-              'grad_accum_steps', 'loss_scale', 'ema_decay'),
+              'grad_accum_steps', 'loss_scale', 'goal_mean_loss_weight', 'ema_decay'),
 }
 
 

@@ -20,6 +20,7 @@ import pytest
 
 from configs import demo
 from goalnet_jax import checkpoints
+from goalnet_jax import heatmaps
 from goalnet_jax import parallel
 from goalnet_jax import steps
 from goalnet_jax import train
@@ -100,6 +101,27 @@ def test_a_few_steps_lower_the_loss(data_dir):
   assert np.isfinite(losses).all()
   # Every step on the same batch lowers its loss (by about 1e-3 each at this learning rate).
   assert np.all(np.diff(losses) < 0), losses
+
+
+def test_the_goal_mean_term_adds_its_weight_times_the_soft_argmax_error(data_dir):
+  config, weighted = small_config(data_dir), small_config(data_dir)
+  weighted.train.goal_mean_loss_weight = 0.25
+  model = checkpoints.model_from_config(config)
+  state = train_state.create_train_state(config, model, parallel.make_mesh())
+  batch = next(iter(train.train_batches(config, 0)))
+  batch = {k: jnp.asarray(batch[k]) for k in steps.batch_keys(config, train=True)}
+  rng = jax.random.key(3)
+  authors, _ = steps.train_loss(state.params, state, batch, rng, model=model, config=config)
+  total, _ = steps.train_loss(state.params, state, batch, rng, model=model, config=weighted)
+  obs_maps, goal_map, _ = steps.render_batch(batch['centers'], config)
+  (goal_logits, _), _ = model.apply({'params': state.params, **state.model_state}, obs_maps,
+                                    goal_map, None, train=True, rngs={'dropout': rng},
+                                    mutable=list(state.model_state))
+  xy = np.asarray(heatmaps.soft_argmax(goal_logits))
+  error = ((xy - np.asarray(batch['centers'][:, 15:])) ** 2).sum(-1).mean(-1)
+  term = error[np.asarray(batch['mask'])].mean()
+  assert term > 1.0  # an untrained map's mean is pixels away from the centres
+  np.testing.assert_allclose(float(total) - float(authors), 0.25 * term, rtol=1e-4)
 
 
 def test_runs_that_differ_outside_the_steps_share_their_programs(data_dir):
