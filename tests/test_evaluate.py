@@ -108,11 +108,12 @@ def test_model_evaluation_cli(workdir, tmp_path, monkeypatch, capsys):
   assert table.startswith('| method | MSE 0.5s | MSE 1.0s | MSE 1.5s | C_MSE | CF_MSE | NLL |')
   assert '| GoalNet (none, TTST), top-1 (the most probable future) |' in table
   assert 'GoalNet (none, TTST)' in capsys.readouterr().out
-  # One future, read out as asked (batch 3: the shapes of test_predict's readouts).
+  # One future, read out as asked (batch 3: the shapes of test_predict's readouts); without
+  # the KDE-NLL, whose default 2,000 futures a window took 90% of this test's time.
   assert evaluate.main(['--checkpoint', str(workdir), '--dataset', 'synthetic', '--split',
                         'test', '--max-windows', '5', '--batch-size', '3', '--num-samples', '1',
                         '--readout', 'tempered', '--readout-temperature', '0.3',
-                        '--output', str(tmp_path / 'one')]) == 0
+                        '--nll-samples', '0', '--output', str(tmp_path / 'one')]) == 0
   one = json.loads((tmp_path / 'one.json').read_text())
   assert one['method'] == 'GoalNet (none, one future: tempered, T=0.3)'
   assert one['settings']['readout'] == 'tempered'
