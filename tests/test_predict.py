@@ -17,6 +17,12 @@ import helpers
 IMAGE_SIZE = helpers.TINY_IMAGE_SIZE
 SCALE = helpers.TINY_SCALE
 CANVAS = helpers.TINY_CANVAS
+# TTST goals are k-means centres of sampled pixels. Two compiled programs may round a distance
+# differently and so assign a pixel at a near-tie to the other centre, which moves
+# that centre by a few thousandths of a pixel (a fresh-clone CI run: 289.5217 against 289.5290 px,
+# 1 of 24 values). A tenth of an original pixel is well above such a flip's move and far below
+# the distance between two goals of one track (tens to hundreds of pixels).
+GOAL_ATOL = 0.1
 
 
 def walking_tracks(n: int) -> np.ndarray:
@@ -64,9 +70,9 @@ def test_chunked_decode_and_box_fallback(predictor):
                                rel_threshold=predictor.rel_threshold, scale=SCALE,
                                canvas=CANVAS, decode_chunk=2)
   # The goals are drawn before any decoding, so chunking cannot move them; the two programs may
-  # still round them differently (a fresh-clone CI run: 1 ulp of 911.63 px in 1 of 24 values).
-  np.testing.assert_allclose(whole['goals'], chunked['goals'], rtol=1e-6)
-  np.testing.assert_allclose(whole['centers'], chunked['centers'], atol=1e-3)
+  # still round them differently (see GOAL_ATOL), and a goal's move carries into its centres.
+  np.testing.assert_allclose(whole['goals'], chunked['goals'], rtol=0, atol=GOAL_ATOL)
+  np.testing.assert_allclose(whole['centers'], chunked['centers'], rtol=0, atol=GOAL_ATOL)
   # Without a bbox module every box keeps the last observed size.
   size = np.asarray(chunked['boxes'][..., 2:] - chunked['boxes'][..., :2])
   last = obs[:, -1, 2:] - obs[:, -1, :2]
@@ -91,8 +97,8 @@ def test_futures_are_the_sampled_ones_most_probable_first(predictor):
   order = np.argsort(-probabilities, axis=1, kind='stable')
   np.testing.assert_allclose(out['probabilities'],
                              np.take_along_axis(probabilities, order, axis=1), rtol=1e-6)
-  np.testing.assert_allclose(out['goals'], np.take_along_axis(np.asarray(goals), order[..., None],
-                                                              axis=1) / SCALE, rtol=1e-6)
+  want_goals = np.take_along_axis(np.asarray(goals), order[..., None], axis=1) / SCALE
+  np.testing.assert_allclose(out['goals'], want_goals, rtol=0, atol=GOAL_ATOL)
   assert (np.diff(out['probabilities'], axis=1) <= 0).all()
 
 
