@@ -18,6 +18,16 @@ Which path runs (``$GOALNET_CONV``, read once per process, or ``route(...)``):
 * ``onednn``: oneDNN wherever it loads and the program runs on the CPU;
 * ``xla``: XLA's own convolutions everywhere.
 
+``route`` is a ``jax.make_user_context``: its value is part of every jit cache key, so a
+function jitted outside ``route('xla')`` and called inside it is traced again, and a compiled
+program never mixes routes.
+
+Reproducibility: how each convolution runs on oneDNN (threads, and float32 kernels for a large
+bf16 weight gradient) is a fixed rule of its shape, never a timing (``csrc/onednn_conv.cc``),
+with ``threads()`` OpenMP threads; so two processes on the same machine, with the same thread
+count, compute the same bits. Across CPU kinds oneDNN picks other kernels, which sum in another
+order.
+
 Nothing here raises because a machine lacks the wheel, a compiler or a supported CPU: the
 library that cannot be built or loaded, or a convolution oneDNN has no kernel for, leaves XLA's
 convolution in place with one logged line saying why. ``goalnet_jax.export`` traces with
@@ -34,7 +44,6 @@ itself; the package stays pure Python and ``pip install`` cannot fail on a compi
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import functools
 import hashlib
@@ -45,7 +54,7 @@ import pathlib
 import shutil
 import subprocess
 import tempfile
-from typing import Iterator, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -77,7 +86,6 @@ class Spec(NamedTuple):
   padding: tuple[tuple[int, int], tuple[int, int]] = ((0, 0), (0, 0))
   dilation: tuple[int, int] = (1, 1)
   groups: int = 1
-  threads: int = 0  # OpenMP threads per call; 0: as many as XLA's intra-op pool
 
 
 # ------------------------------------------------------------------------ build and load
@@ -160,13 +168,19 @@ def _build() -> pathlib.Path:
 
 
 @functools.cache
-def _library() -> ctypes.CDLL:
-  """The binding, built, loaded and registered with XLA:CPU; raises ``Unavailable``."""
-  path = _build()
+def _load() -> ctypes.CDLL | Unavailable:
+  """The binding, built, loaded and registered with XLA:CPU, or why not: tried once per
+  process (a failed build is not retried at every call)."""
   try:
-    library = ctypes.CDLL(str(path))
-  except OSError as error:
-    raise Unavailable(f'cannot load {path}: {error}') from error
+    path = _build()
+    try:
+      library = ctypes.CDLL(str(path))
+    except OSError as error:
+      raise Unavailable(f'cannot load {path}: {error}') from error
+  except Unavailable as error:
+    return error
+  except Exception as error:  # noqa: BLE001 -- a missing fast path must never stop the model
+    return Unavailable(f'{type(error).__name__}: {error}')
   library.goalnet_onednn_conv_prepare.restype = ctypes.c_int
   library.goalnet_onednn_conv_prepare.argtypes = (ctypes.POINTER(ctypes.c_int64),
                                                   ctypes.c_char_p, ctypes.c_int64)
@@ -174,6 +188,14 @@ def _library() -> ctypes.CDLL:
     jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, target)),
                                 platform='cpu')
   return library
+
+
+def _library() -> ctypes.CDLL:
+  """The loaded binding; raises ``Unavailable`` (the same one every time)."""
+  loaded = _load()
+  if isinstance(loaded, Unavailable):
+    raise loaded
+  return loaded
 
 
 def version() -> str:
@@ -186,39 +208,51 @@ def version() -> str:
 # --------------------------------------------------------------------------------- routing
 
 @functools.cache
+def threads() -> int:
+  """OpenMP threads for a large convolution: ``$OMP_NUM_THREADS`` when set, else the CPUs this
+  process may run on. Read once, so that every primitive of the process is built alike."""
+  requested = os.environ.get('OMP_NUM_THREADS', '').split(',')[0].strip()
+  if requested.isdigit() and int(requested) > 0:
+    return int(requested)
+  return len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count() or 1
+
+
+@functools.cache
 def _loads(route_name: str) -> bool:
-  try:
-    _library()
-  except Exception as error:  # noqa: BLE001 -- a missing fast path must never stop the model
-    reason = error if isinstance(error, Unavailable) else f'{type(error).__name__}: {error}'
+  loaded = _load()
+  if isinstance(loaded, Unavailable):
     (logger.info if route_name == 'auto' else logger.warning)(
-        'oneDNN convolutions unavailable, using XLA convolutions: %s', reason)
+        'oneDNN convolutions unavailable, using XLA convolutions: %s', loaded)
     return False
   return True
 
 
-_override: list[str] = []  # route(...) contexts, innermost last
+def _checked(name: str, where: str) -> str:
+  if name not in ROUTES:
+    raise ValueError(f'{where} must be one of {ROUTES}, got {name!r}')
+  return name
+
+
+@functools.cache
+def environment_route() -> str:
+  """``$GOALNET_CONV`` (default ``'auto'``), read once per process."""
+  return _checked(os.environ.get(ROUTE_ENV, 'auto'), ROUTE_ENV)
+
+
+# The innermost ``route(...)``'s name, or None; a jit cache key, thread-local.
+_route_context = jax.make_user_context(default_value=None)
 
 
 def requested_route() -> str:
   """``'auto'``, ``'onednn'`` or ``'xla'``: the innermost ``route`` context, else
-  ``$GOALNET_CONV`` (default ``'auto'``)."""
-  name = _override[-1] if _override else os.environ.get(ROUTE_ENV, 'auto')
-  if name not in ROUTES:
-    raise ValueError(f'{ROUTE_ENV} must be one of {ROUTES}, got {name!r}')
-  return name
+  ``environment_route()``."""
+  return _route_context.value or environment_route()
 
 
-@contextlib.contextmanager
-def route(name: str) -> Iterator[None]:
-  """Convolutions traced inside take the path ``name`` (one of ``ROUTES``)."""
-  if name not in ROUTES:
-    raise ValueError(f'route must be one of {ROUTES}, got {name!r}')
-  _override.append(name)
-  try:
-    yield
-  finally:
-    _override.pop()
+def route(name: str):
+  """A context in which convolutions take the path ``name`` (one of ``ROUTES``); jitted
+  functions called inside are traced and compiled for it."""
+  return _route_context(_checked(name, 'route'))
 
 
 def active() -> bool:
@@ -244,29 +278,54 @@ def _problem(x_shape: Sequence[int], kernel_shape: Sequence[int], spec: Spec,
       jax.ShapeDtypeStruct(tuple(x_shape), jnp.float32),
       jax.ShapeDtypeStruct(tuple(kernel_shape), jnp.float32)).shape[1:3]
   return (n, h, w, c, o, kh, kw, out_h, out_w, *spec.strides, pt, pb, pl, pr, *spec.dilation,
-          spec.groups, int(bf16), int(bf16 and bf16_out), spec.threads)
+          spec.groups, int(bf16), int(bf16 and bf16_out), threads())
 
 
 @functools.cache
 def prepare(problem: tuple[int, ...]) -> tuple[bool, str]:
   """Builds oneDNN's three primitives for ``problem`` (``_problem``'s tuple): ``(True, the
-  kernels chosen)``, or ``(False, why not)`` with one logged line."""
+  kernels chosen)``, or ``(False, why not)``."""
   info = ctypes.create_string_buffer(1024)
   status = _library().goalnet_onednn_conv_prepare((ctypes.c_int64 * len(problem))(*problem),
                                                   info, ctypes.c_int64(len(info)))
-  text = info.value.decode(errors='replace')
-  if status != 0:
-    logger.warning('oneDNN has no convolution for %s, using XLA\'s: %s', problem, text)
-  return status == 0, text
+  return status == 0, info.value.decode(errors='replace')
+
+
+# A tiny problem of each dtype: where oneDNN has no kernel for it, it has none for any shape.
+_PROBE = ((1, 4, 4, 8), (3, 3, 8, 8), Spec(padding=((1, 1), (1, 1))))
+
+
+@functools.cache
+def dtype_supported(bf16: bool) -> bool:
+  """Whether oneDNN has convolutions of this dtype on this CPU (bf16 needs AVX-512 BF16 or
+  AMX units, or oneDNN's AVX-512 emulation); logs one line per process when not."""
+  ok, why = prepare(_problem(*_PROBE, bf16=bf16, bf16_out=bf16))
+  if not ok:
+    logger.warning('oneDNN has no %s convolutions on this CPU (%s); they run on XLA',
+                   'bfloat16' if bf16 else 'float32', why)
+  return ok
+
+
+_unsupported_shapes: set[tuple[int, ...]] = set()
 
 
 def supports(x_shape: Sequence[int], kernel_shape: Sequence[int], spec: Spec,
              bf16: bool, bf16_out: bool = False) -> bool:
   """Whether ``conv2d`` of these shapes (bf16 inputs, a bf16 result) runs on oneDNN when
-  traced now (not for symbolic shapes, as ``jax.export`` traces with)."""
+  traced now (not for symbolic shapes, as ``jax.export`` traces with). The first shape of the
+  process that oneDNN refuses is logged; later ones go to the debug log."""
   if not all(isinstance(d, int) for d in (*x_shape, *kernel_shape)):
     return False
-  return active() and prepare(_problem(x_shape, kernel_shape, spec, bf16, bf16_out))[0]
+  if not (active() and dtype_supported(bf16)):
+    return False
+  problem = _problem(x_shape, kernel_shape, spec, bf16, bf16_out)
+  ok, why = prepare(problem)
+  if not ok and problem not in _unsupported_shapes:
+    (logger.debug if _unsupported_shapes else logger.warning)(
+        'oneDNN has no convolution for %s, using XLA\'s (further such shapes are logged at '
+        'debug level): %s', problem, why)
+    _unsupported_shapes.add(problem)
+  return ok
 
 
 # ---------------------------------------------------------------------------------- the op
@@ -283,12 +342,12 @@ def _attributes(spec: Spec) -> dict[str, np.int64]:
   (pt, pb), (pl, pr) = spec.padding
   values = dict(stride_h=spec.strides[0], stride_w=spec.strides[1], pad_top=pt, pad_bottom=pb,
                 pad_left=pl, pad_right=pr, dilation_h=spec.dilation[0],
-                dilation_w=spec.dilation[1], groups=spec.groups, threads=spec.threads)
+                dilation_w=spec.dilation[1], groups=spec.groups, threads=threads())
   return {name: np.int64(value) for name, value in values.items()}
 
 
 def _call(target: str, results, *operands: jax.Array, spec: Spec):
-  call = jax.ffi.ffi_call(TARGETS[target], results, vmap_method='expand_dims')
+  call = jax.ffi.ffi_call(TARGETS[target], results, vmap_method='sequential')
   return call(*operands, **_attributes(spec))
 
 

@@ -11,6 +11,7 @@ absolute products (``_bound``).
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -27,6 +28,11 @@ from goalnet_jax import layers, onednn_conv
 requires_onednn = pytest.mark.skipif(
     not onednn_conv.active() and os.environ.get('CI') != 'true',
     reason='oneDNN convolutions do not load here (see the log)')
+# oneDNN 3.2 has bf16 convolutions only with AVX-512 (BF16 or AMX units, or its AVX-512
+# emulation); an AVX2-only CPU has none, and test_bfloat16_falls_back_to_xla checks that instead.
+requires_bf16_kernels = pytest.mark.skipif(
+    onednn_conv.active() and not onednn_conv.dtype_supported(bf16=True),
+    reason='oneDNN has no bf16 convolutions on this CPU: test_bfloat16_falls_back_to_xla runs')
 
 # (x shape, kernel shape, spec): every kind of convolution GoalNet has.
 CASES = {
@@ -84,6 +90,7 @@ def test_float32_matches_xla(case):
 
 
 @requires_onednn
+@requires_bf16_kernels
 @pytest.mark.parametrize('case', list(CASES))
 def test_bfloat16_within_the_summation_bound(case):
   x, kernel, bias, cotangent, spec = _operands(case)
@@ -113,6 +120,7 @@ def test_bfloat16_within_the_summation_bound(case):
 
 
 @requires_onednn
+@requires_bf16_kernels
 @pytest.mark.parametrize('case', ['3x3', '2x2 stride 2', '7x7 depthwise'])
 def test_bfloat16_result_is_the_float32_result_rounded_once(case):
   """``out_dtype=bfloat16``: oneDNN rounds its float32 sum once, so y (and dx) are the float32
@@ -135,6 +143,7 @@ def test_bfloat16_result_is_the_float32_result_rounded_once(case):
 
 
 @requires_onednn
+@requires_bf16_kernels
 def test_gradients_come_back_in_the_operands_dtypes():
   x, kernel, bias, cotangent, spec = _operands('3x3')
   x16, k16 = x.astype(jnp.bfloat16), kernel.astype(jnp.bfloat16)
@@ -246,31 +255,144 @@ def test_route_xla_context_and_env_choice(monkeypatch):
     assert not onednn_conv.active()
     hlo = jax.jit(layer.apply).lower(variables, x).compile().as_text()
   assert 'GoalnetOnednnConv' not in hlo
+  # $GOALNET_CONV is read once per process: a later change does not move routes under jit.
   monkeypatch.setenv(onednn_conv.ROUTE_ENV, 'xla')
-  assert onednn_conv.requested_route() == 'xla' and not onednn_conv.active()
-  monkeypatch.setenv(onednn_conv.ROUTE_ENV, 'fast')
-  with pytest.raises(ValueError, match='GOALNET_CONV must be one of'):
-    onednn_conv.requested_route()
+  assert onednn_conv.requested_route() == onednn_conv.environment_route()
   with pytest.raises(ValueError, match='route must be one of'):
     with onednn_conv.route('gpu'):
       pass
+  code = 'from goalnet_jax import onednn_conv; print(onednn_conv.requested_route())'
+  for value, expected in (('xla', 'xla'), ('fast', 'GOALNET_CONV must be one of')):
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         env=dict(os.environ, GOALNET_CONV=value))
+    assert expected in out.stdout + out.stderr, out.stderr[-2000:]
+
+
+@requires_onednn
+def test_the_route_is_part_of_what_is_compiled():
+  """A function jitted outside ``route('xla')`` and called inside it is traced and compiled
+  again for XLA's convolutions (and back), so one compiled program never mixes routes."""
+  x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 8, 8, 4)), jnp.float32)
+  layer = layers.conv(8, 3)
+  variables = layer.init(jax.random.key(0), x)
+  traced = []
+
+  @jax.jit
+  def apply(v, x):
+    traced.append(onednn_conv.requested_route())
+    return layer.apply(v, x)
+
+  onednn = apply(variables, x)
+  with onednn_conv.route('xla'):
+    xla = apply(variables, x)
+    assert 'GoalnetOnednnConv' not in apply.lower(variables, x).as_text()
+  again = apply(variables, x)
+  assert 'GoalnetOnednnConv' in apply.lower(variables, x).as_text()
+  assert traced[0] != 'xla' and traced[1] == 'xla' and len(traced) == 2  # the last: a hit
+  np.testing.assert_allclose(onednn, xla, rtol=0, atol=1e-5 * float(jnp.max(jnp.abs(xla))))
+  np.testing.assert_array_equal(onednn, again)
+
+
+@requires_onednn
+def test_the_custom_calls_refuse_other_dtypes_and_shapes():
+  """The C++ side checks every operand itself (the Python wrapper is not the only guard): an
+  f16 result, a w of another dtype than x, or shapes that are not one convolution are refused
+  with an error naming them, before anything is written."""
+  onednn_conv.conv2d(jnp.ones((1, 4, 4, 2)), jnp.ones((3, 3, 2, 4)))  # registers the targets
+  attributes = onednn_conv._attributes(onednn_conv.Spec(padding=((1, 1), (1, 1))))
+  x, w, b = jnp.ones((1, 4, 4, 2)), jnp.ones((3, 3, 2, 4)), jnp.ones(4)
+  result = lambda *shape, dtype=jnp.float32: jax.ShapeDtypeStruct(shape, dtype)
+  bf16 = lambda a: a.astype(jnp.bfloat16)
+  cases = {
+      'y must be f32, got f16': (x, w, b, result(1, 4, 4, 4, dtype=jnp.float16)),
+      'y must be f32 or bf16, got f16': (bf16(x), bf16(w), b,
+                                         result(1, 4, 4, 4, dtype=jnp.float16)),
+      'w must be bf16, got f32': (bf16(x), w, b, result(1, 4, 4, 4)),
+      'x must be f32 or bf16, got f16': (x.astype(jnp.float16), w, b, result(1, 4, 4, 4)),
+      'bias must be f32, got bf16': (x, w, bf16(b), result(1, 4, 4, 4)),
+      'shapes are not one convolution (groups 1): x (1, 4, 4, 2), w (3, 3, 2, 4), '
+      'bias (4), y (1, 4, 5, 4)': (x, w, b, result(1, 4, 5, 4)),
+      'shapes are not one convolution (groups 1): x (1, 4, 4, 2), w (3, 3, 3, 4)':
+          (x, jnp.ones((3, 3, 3, 4)), b, result(1, 4, 4, 4)),
+      'ranks must be x 4, w 4, bias 1, y 4': (x, w, jnp.ones((1, 4)), result(1, 4, 4, 4)),
+  }
+  for message, (*operands, out) in cases.items():
+    call = jax.ffi.ffi_call(onednn_conv.TARGETS['forward'], out)
+    with pytest.raises(Exception, match=re.escape(f'onednn_conv forward: {message}')):
+      jax.block_until_ready(jax.jit(lambda *a: call(*a, **attributes))(*operands))
+  backward_data = jax.ffi.ffi_call(onednn_conv.TARGETS['backward_data'],
+                                   result(1, 4, 4, 2, dtype=jnp.float16))
+  with pytest.raises(Exception, match='onednn_conv backward data: dx must be f32, got f16'):
+    jax.block_until_ready(backward_data(jnp.ones((1, 4, 4, 4)), w, **attributes))
+  backward_weights = jax.ffi.ffi_call(onednn_conv.TARGETS['backward_weights'],
+                                      (result(3, 3, 2, 4), result(5)))
+  with pytest.raises(Exception, match='onednn_conv backward weights: shapes are not one'):
+    jax.block_until_ready(backward_weights(x, jnp.ones((1, 4, 4, 4)), **attributes))
+
+
+BF16_FALLBACK_SCRIPT = textwrap.dedent('''
+    import logging, jax, jax.numpy as jnp, numpy as np
+    logging.basicConfig(level=logging.INFO, format='%(name)s: %(message)s')
+    from goalnet_jax import layers, onednn_conv
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 12, 16, 8)), jnp.float32)
+    for size, features in ((3, 16), (1, 5), (3, 8), (2, 4)):
+      layer = layers.conv(features, size, dtype=jnp.bfloat16)
+      v = layer.init(jax.random.key(0), x)
+      loss = lambda v, x: jnp.sum(layer.apply(v, x).astype(jnp.float32) ** 2)
+      grad = jax.jit(jax.grad(loss))
+      assert 'GoalnetOnednnConv' not in grad.lower(v, x).as_text()
+      with onednn_conv.route('xla'):
+        expected = jax.jit(jax.grad(loss))(v, x)
+      for a, b in zip(jax.tree.leaves(grad(v, x)), jax.tree.leaves(expected)):
+        np.testing.assert_array_equal(a, b)
+    print('fallback ok')
+''')
+
+
+@requires_onednn
+def test_bfloat16_falls_back_to_xla_where_the_cpu_has_no_bf16_kernels():
+  """On a CPU where oneDNN has no bf16 convolution (oneDNN 3.2 on AVX2 only), a bf16 model's
+  convolutions are XLA's, bit for bit, and the process says so in one line for all shapes.
+  Where the CPU has bf16 units (avx512_bf16, amx_bf16) oneDNN must not refuse."""
+  if onednn_conv.dtype_supported(bf16=True):
+    pytest.skip('oneDNN has bf16 convolutions on this CPU: the bf16 tests above run instead')
+  with open('/proc/cpuinfo') as cpuinfo:
+    flags = set(next((line.split(':', 1)[1].split() for line in cpuinfo
+                      if line.startswith('flags')), []))
+  assert not flags & {'avx512_bf16', 'amx_bf16'}, f'oneDNN refused bf16 on a CPU with {flags}'
+  out = subprocess.run([sys.executable, '-c', BF16_FALLBACK_SCRIPT], capture_output=True,
+                       text=True, timeout=300, env=dict(os.environ, GOALNET_CONV='onednn'))
+  assert out.returncode == 0 and 'fallback ok' in out.stdout, out.stderr[-3000:]
+  lines = [l for l in out.stderr.splitlines() if l.startswith('goalnet_jax.onednn_conv')]
+  assert len(lines) == 1 and 'no bfloat16 convolutions on this CPU' in lines[0], lines
 
 
 def test_missing_library_falls_back_to_xla_with_one_line():
-  """Without the wheel (here: a root with nothing in it) the model runs on XLA and says why."""
+  """Without the wheel (here: a root with nothing in it) the model runs on XLA and says why,
+  once: the failed build is tried once per process, however often convolutions are traced."""
   code = '''
 import logging, jax, jax.numpy as jnp
 logging.basicConfig(level=logging.INFO, format='%(name)s: %(message)s')
 from goalnet_jax import layers, onednn_conv
+builds = []
+build = onednn_conv._build
+onednn_conv._build = lambda: builds.append(1) or build()
 x = jnp.ones((1, 4, 4, 2))
-layer = layers.conv(3, 3)
-v = layer.init(jax.random.key(0), x)
-print(float(layer.apply(v, x).sum()), onednn_conv.active())
+for features in (3, 4, 5):
+  layer = layers.conv(features, 3)
+  v = layer.init(jax.random.key(0), x)
+  float(layer.apply(v, x).sum())
+for _ in range(2):
+  try:
+    onednn_conv.version()
+  except onednn_conv.Unavailable:
+    pass
+print(len(builds), onednn_conv.active())
 '''
   env = dict(os.environ, GOALNET_ONEDNN_ROOT='/nonexistent', GOALNET_CONV='onednn')
   out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True, text=True)
   assert out.returncode == 0, out.stderr[-2000:]
-  assert out.stdout.split()[-1] == 'False'
+  assert out.stdout.split()[-2:] == ['1', 'False'], out.stdout
   lines = [l for l in out.stderr.splitlines() if 'oneDNN convolutions unavailable' in l]
   assert len(lines) == 1 and 'GOALNET_ONEDNN_ROOT' in lines[0], out.stderr[-2000:]
 

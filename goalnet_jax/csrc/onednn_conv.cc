@@ -3,34 +3,38 @@
 // gradient. goalnet_jax/onednn_conv.py compiles this file on first use against the headers and
 // library of the PyPI wheels onednn-devel-cpu-gomp / onednn-cpu-gomp.
 //
-// Operands (all dense, row-major):
-//   x   f32 or bf16 (..., N, H, W, C)
-//   w   same dtype as x (..., KH, KW, C/G, O)         JAX's HWIO, G groups of O/G outputs
-//   b   f32 (..., O)
-//   y   f32, or bf16 for bf16 inputs (..., N, OH, OW, O)
-//   dy  f32 or bf16 like y; dx like y's dtype, shaped like x; dw f32 like w; db f32 like b.
-// Products accumulate in float32; a bf16 y or dx is rounded once, at the end.
-// Leading dimensions ("...") come from jax.vmap (vmap_method="expand_dims"): each operand's
-// leading extent is 1 or the result's, and the primitive runs once per leading index.
+// Operands (dense, row-major, exactly these ranks; jax.vmap loops over calls,
+// vmap_method="sequential"):
+//   x   f32 or bf16 (N, H, W, C)
+//   w   x's dtype (KH, KW, C/G, O)          JAX's HWIO, G groups of O/G outputs
+//   b   f32 (O)
+//   y   f32, or bf16 for bf16 inputs (N, OH, OW, O)
+//   dy  x's dtype, shaped like y; dx f32 (or bf16 for bf16 inputs) shaped like x;
+//   dw  f32 shaped like w; db f32 shaped like b.
+// Products accumulate in float32; a bf16 y or dx is rounded once, at the end. Any other dtype
+// or a shape that is not one convolution is refused with an error that names it.
 //
 // oneDNN picks the kernel for this CPU itself (AMX, AVX512-BF16, AVX-512, AVX2). Activations
 // are passed as they are (format nhwc); weights go in oneDNN's preferred blocked layout, with a
-// reorder from HWIO on every call (the weights change every training step). Primitive
-// descriptors and primitives are cached per shape. One mutex serialises the calls, so that two
-// convolutions XLA runs concurrently do not each start a team of OpenMP threads on the same
-// cores; each call uses `threads` OpenMP threads (0: XLA's intra-op thread count).
+// reorder from HWIO on every call (the weights change every training step). Primitives are
+// cached per problem. One mutex serialises the calls, so that two convolutions XLA runs
+// concurrently do not each start a team of OpenMP threads on the same cores.
+//
+// Reproducibility: how a primitive runs (its thread count, and float32 kernels for a large
+// bf16 weight gradient) is a fixed rule of the problem (Choose), never a timing, so two
+// processes on one machine build the same primitives and sum in the same order. The thread
+// count comes from Python with the problem (the process's CPUs, or $OMP_NUM_THREADS), not
+// from whichever thread happens to call.
 
 #include <omp.h>
 
-#include <chrono>
 #include <cstdint>
 #include <cstring>
 #include <map>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
-#include <type_traits>
-#include <utility>
 #include <vector>
 
 #include "oneapi/dnnl/dnnl.hpp"
@@ -38,23 +42,37 @@
 
 namespace ffi = xla::ffi;
 
+// The custom calls' attributes, decoded by name into one struct.
+struct Attributes {
+  int64_t stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right;
+  int64_t dilation_h, dilation_w, groups, threads;
+};
+
+XLA_FFI_REGISTER_STRUCT_ATTR_DECODING(
+    Attributes, ffi::StructMember<int64_t>("stride_h"), ffi::StructMember<int64_t>("stride_w"),
+    ffi::StructMember<int64_t>("pad_top"), ffi::StructMember<int64_t>("pad_bottom"),
+    ffi::StructMember<int64_t>("pad_left"), ffi::StructMember<int64_t>("pad_right"),
+    ffi::StructMember<int64_t>("dilation_h"), ffi::StructMember<int64_t>("dilation_w"),
+    ffi::StructMember<int64_t>("groups"), ffi::StructMember<int64_t>("threads"));
+
 namespace {
 
 using dims = dnnl::memory::dims;
 using dt = dnnl::memory::data_type;
 using tag = dnnl::memory::format_tag;
 
-// What a convolution is, independent of the leading (vmap) dimensions.
+// What a convolution is.
 struct Problem {
   int64_t n, h, w, c, o, kh, kw, oh, ow;
   int64_t stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right;
   int64_t dilation_h, dilation_w, groups;
-  bool bf16;      // inputs (x, w, dy) in bfloat16
-  bool bf16_out;  // y and dx in bfloat16 (else float32); dw and db are always float32
+  bool bf16;        // inputs (x, w, dy) in bfloat16
+  bool bf16_out;    // y and dx in bfloat16 (else float32); dw and db are always float32
+  int64_t threads;  // OpenMP threads for a large problem
 
   std::vector<int64_t> Key(int64_t kind) const {
     return {kind, n, h, w, c, o, kh, kw, oh, ow, stride_h, stride_w, pad_top, pad_bottom,
-            pad_left, pad_right, dilation_h, dilation_w, groups, bf16, bf16_out, omp_get_max_threads()};
+            pad_left, pad_right, dilation_h, dilation_w, groups, bf16, bf16_out, threads};
   }
   dt Input() const { return bf16 ? dt::bf16 : dt::f32; }
   dt Output() const { return bf16_out ? dt::bf16 : dt::f32; }
@@ -83,6 +101,48 @@ struct Problem {
     if (groups == 1) return dnnl::memory::desc({o, c, kh, kw}, type, tag::any);
     return dnnl::memory::desc({groups, og, cg, kh, kw}, type, tag::any);
   }
+};
+
+int64_t Flops(const Problem& p) {
+  return 2 * p.n * p.oh * p.ow * p.kh * p.kw * (p.c / p.groups) * p.o;
+}
+
+// How one primitive runs: its OpenMP threads (oneDNN splits the work for the thread count it
+// is created with) and, for a bf16 weight gradient, whether it runs float32 kernels on float32
+// copies of x and dy.
+struct Variant {
+  int threads;
+  bool upconvert;
+};
+
+enum Kind : int64_t { kForward = 0, kBackwardData = 1, kBackwardWeights = 2 };
+
+// Below this many FLOPs a problem runs on one thread: a team's start and barriers cost about
+// what such work does (the timed choice this rule replaces picked either at random there).
+constexpr int64_t kSmallFlops = int64_t{1} << 22;
+// A bf16 weight gradient above this many FLOPs runs float32 kernels: oneDNN 3.2's bf16
+// weight-gradient kernel on a team took 120-140 ms where one thread took 0.45 ms (6x8 64->64
+// layers, AVX512-BF16 EPYC), and float32 kernels also sum in float32 throughout.
+constexpr int64_t kUpconvertFlops = int64_t{1} << 26;
+
+Variant Choose(const Problem& p, Kind kind) {
+  const int64_t flops = Flops(p);
+  const int threads = flops < kSmallFlops ? 1 : static_cast<int>(p.threads);
+  return {threads, kind == kBackwardWeights && p.bf16 && flops >= kUpconvertFlops};
+}
+
+// Sets the calling thread's OpenMP thread count for a scope, restored however it is left.
+class ScopedThreads {
+ public:
+  explicit ScopedThreads(int threads) : previous_(omp_get_max_threads()) {
+    omp_set_num_threads(threads);
+  }
+  ~ScopedThreads() { omp_set_num_threads(previous_); }
+  ScopedThreads(const ScopedThreads&) = delete;
+  ScopedThreads& operator=(const ScopedThreads&) = delete;
+
+ private:
+  int previous_;
 };
 
 dnnl::engine& Engine() {
@@ -150,20 +210,9 @@ dnnl::convolution_forward::primitive_desc ForwardDesc(const Problem& p) {
       p.Dilates(), p.PadL(), p.PadR(), Attr());
 }
 
-// How one primitive runs: its OpenMP threads (oneDNN splits the work for the thread count it
-// is created with) and, for a bf16 weight gradient, whether it runs float32 kernels on float32
-// copies of x and dy (oneDNN 3.2's bf16 weight-gradient kernel is 10-100x slower than its
-// float32 one on small problems, measured on an AVX512-BF16 CPU).
-struct Variant {
-  int threads;
-  bool upconvert = false;
-};
-
-int64_t Flops(const Problem& p) {
-  return 2 * p.n * p.oh * p.ow * p.kh * p.kw * (p.c / p.groups) * p.o;
-}
-
+// Each primitive type runs on the call's buffers in its custom call's order.
 struct Forward {
+  static constexpr Kind kKind = kForward;
   Variant variant;
   dnnl::convolution_forward::primitive_desc desc;
   dnnl::convolution_forward primitive;
@@ -172,24 +221,18 @@ struct Forward {
   Forward(const Problem& p, Variant v)
       : variant(v), desc(ForwardDesc(p)), primitive(desc), scratchpad(desc.scratchpad_desc()),
         weights(p.UserWeights(p.Input()), desc.weights_desc()) {}
-  void Run(dnnl::stream& stream, void* x, void* w, void* b, void* y) {
-    dnnl::memory src(desc.src_desc(), Engine(), x);
-    dnnl::memory wei(desc.weights_desc(), Engine(), weights.Run(stream, w));
-    dnnl::memory bias(desc.bias_desc(), Engine(), b), dst(desc.dst_desc(), Engine(), y);
+  void Run(dnnl::stream& stream, void* const* b) {  // x, w, bias, y
+    dnnl::memory src(desc.src_desc(), Engine(), b[0]);
+    dnnl::memory wei(desc.weights_desc(), Engine(), weights.Run(stream, b[1]));
+    dnnl::memory bias(desc.bias_desc(), Engine(), b[2]), dst(desc.dst_desc(), Engine(), b[3]);
     primitive.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_WEIGHTS, wei},
                                {DNNL_ARG_BIAS, bias}, {DNNL_ARG_DST, dst},
                                {DNNL_ARG_SCRATCHPAD, scratchpad.memory}});
   }
-  // Zero operands of the user layouts, for timing a variant.
-  static std::vector<dnnl::memory::desc> Operands(const Problem& p) {
-    return {p.Src(p.Input()), p.UserWeights(p.Input()), p.Bias(), p.Dst(p.Output())};
-  }
-  void Run(dnnl::stream& stream, std::vector<std::vector<char>>& o) {
-    Run(stream, o[0].data(), o[1].data(), o[2].data(), o[3].data());
-  }
 };
 
 struct BackwardData {
+  static constexpr Kind kKind = kBackwardData;
   Variant variant;
   dnnl::convolution_backward_data::primitive_desc desc;
   dnnl::convolution_backward_data primitive;
@@ -202,19 +245,13 @@ struct BackwardData {
              p.PadR(), ForwardDesc(p), Attr()),
         primitive(desc), scratchpad(desc.scratchpad_desc()),
         weights(p.UserWeights(p.Input()), desc.weights_desc()) {}
-  void Run(dnnl::stream& stream, void* dy, void* w, void* dx) {
-    dnnl::memory diff_dst(desc.diff_dst_desc(), Engine(), dy);
-    dnnl::memory wei(desc.weights_desc(), Engine(), weights.Run(stream, w));
-    dnnl::memory diff_src(desc.diff_src_desc(), Engine(), dx);
+  void Run(dnnl::stream& stream, void* const* b) {  // dy, w, dx
+    dnnl::memory diff_dst(desc.diff_dst_desc(), Engine(), b[0]);
+    dnnl::memory wei(desc.weights_desc(), Engine(), weights.Run(stream, b[1]));
+    dnnl::memory diff_src(desc.diff_src_desc(), Engine(), b[2]);
     primitive.execute(stream, {{DNNL_ARG_DIFF_DST, diff_dst}, {DNNL_ARG_WEIGHTS, wei},
                                {DNNL_ARG_DIFF_SRC, diff_src},
                                {DNNL_ARG_SCRATCHPAD, scratchpad.memory}});
-  }
-  static std::vector<dnnl::memory::desc> Operands(const Problem& p) {
-    return {p.Dst(p.Input()), p.UserWeights(p.Input()), p.Src(p.Output())};
-  }
-  void Run(dnnl::stream& stream, std::vector<std::vector<char>>& o) {
-    Run(stream, o[0].data(), o[1].data(), o[2].data());
   }
 };
 
@@ -224,6 +261,7 @@ Problem Float32(Problem p) {
 }
 
 struct BackwardWeights {
+  static constexpr Kind kKind = kBackwardWeights;
   Variant variant;
   dnnl::convolution_backward_weights::primitive_desc desc;
   dnnl::convolution_backward_weights primitive;
@@ -245,370 +283,208 @@ struct BackwardWeights {
   static Problem Kernel(const Problem& user, Variant v) {
     return v.upconvert ? Float32(user) : user;
   }
-  void Run(dnnl::stream& stream, void* x, void* dy, void* dw, void* db) {
-    dnnl::memory src(desc.src_desc(), Engine(), src_up.Run(stream, x));
-    dnnl::memory diff_dst(desc.diff_dst_desc(), Engine(), dst_up.Run(stream, dy));
+  void Run(dnnl::stream& stream, void* const* b) {  // x, dy, dw, db
+    dnnl::memory src(desc.src_desc(), Engine(), src_up.Run(stream, b[0]));
+    dnnl::memory diff_dst(desc.diff_dst_desc(), Engine(), dst_up.Run(stream, b[1]));
     dnnl::memory diff_wei(desc.diff_weights_desc(), Engine(),
-                          weights.primitive ? blocked.data() : dw);
-    dnnl::memory diff_bias(desc.diff_bias_desc(), Engine(), db);
+                          weights.primitive ? blocked.data() : b[2]);
+    dnnl::memory diff_bias(desc.diff_bias_desc(), Engine(), b[3]);
     primitive.execute(stream, {{DNNL_ARG_SRC, src}, {DNNL_ARG_DIFF_DST, diff_dst},
                                {DNNL_ARG_DIFF_WEIGHTS, diff_wei}, {DNNL_ARG_DIFF_BIAS, diff_bias},
                                {DNNL_ARG_SCRATCHPAD, scratchpad.memory}});
-    if (weights.primitive) weights.Run(stream, blocked.data(), dw);
-  }
-  static std::vector<dnnl::memory::desc> Operands(const Problem& p) {
-    return {p.Src(p.Input()), p.Dst(p.Input()), p.UserWeights(dt::f32), p.Bias()};
-  }
-  void Run(dnnl::stream& stream, std::vector<std::vector<char>>& o) {
-    Run(stream, o[0].data(), o[1].data(), o[2].data(), o[3].data());
+    if (weights.primitive) weights.Run(stream, blocked.data(), b[2]);
   }
 };
 
-// Problems below this many FLOPs may run faster on one thread than on a team (the team's
-// start and barriers cost more than the work): both are timed.
-constexpr int64_t kSmallFlops = int64_t{1} << 26;
-
+// The cached primitive of T for `p`, built on first use with its variant's thread count; call
+// with Lock() held. The weight gradient is float32 whatever y's dtype.
 template <typename T>
-std::vector<Variant> Candidates(const Problem& p, int threads) {
-  std::vector<int> counts{threads};
-  if (threads > 1 && Flops(p) < kSmallFlops) counts.push_back(1);
-  std::vector<Variant> variants;
-  for (int count : counts) {
-    variants.push_back({count, false});
-    if (std::is_same_v<T, BackwardWeights> && p.bf16) variants.push_back({count, true});
-  }
-  return variants;
-}
-
-// The fastest variant of T for `p` (the only one when there is one): each is built with its
-// thread count and timed once on zero operands after a first, untimed run.
-template <typename T>
-std::unique_ptr<T> Fastest(const Problem& p) {
-  const int threads = omp_get_max_threads();
-  const std::vector<Variant> variants = Candidates<T>(p, threads);
-  std::unique_ptr<T> best;
-  double best_ms = 0;
-  std::vector<std::vector<char>> operands;
-  if (variants.size() > 1) {
-    for (const auto& desc : T::Operands(p)) operands.emplace_back(desc.get_size(), 0);
-  }
-  dnnl::stream stream(Engine());
-  for (const Variant& v : variants) {
-    omp_set_num_threads(v.threads);
-    auto candidate = std::make_unique<T>(p, v);
-    double ms = 0;
-    if (variants.size() > 1) {
-      candidate->Run(stream, operands);
-      stream.wait();
-      const auto start = std::chrono::steady_clock::now();
-      candidate->Run(stream, operands);
-      stream.wait();
-      ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
-               .count();
-    }
-    if (!best || ms < best_ms) {
-      best = std::move(candidate);
-      best_ms = ms;
-    }
-  }
-  omp_set_num_threads(threads);
-  return best;
-}
-
-enum Kind : int64_t { kForward = 0, kBackwardData = 1, kBackwardWeights = 2 };
-
-// The cached primitive of `Kind` for `p` (the key holds the thread count the call asks for);
-// call with Lock() held.
-template <typename T>
-T& Cached(const Problem& p, int64_t kind) {
+T& Cached(Problem p) {
+  if (T::kKind == kBackwardWeights) p.bf16_out = false;
   static std::map<std::vector<int64_t>, std::unique_ptr<T>> cache;
-  auto& entry = cache[p.Key(kind)];
-  if (!entry) entry = Fastest<T>(p);
+  auto& entry = cache[p.Key(T::kKind)];
+  if (!entry) {
+    const Variant variant = Choose(p, T::kKind);
+    ScopedThreads threads(variant.threads);
+    entry = std::make_unique<T>(p, variant);
+  }
   return *entry;
 }
 
-// Runs `body` with the OpenMP thread count `primitive` was built for, then restores it.
-template <typename T, typename Body>
-void WithThreads(const T& primitive, Body body) {
-  const int threads = omp_get_max_threads();
-  omp_set_num_threads(primitive.variant.threads);
-  body();
-  omp_set_num_threads(threads);
+std::string Shape(ffi::Span<const int64_t> d) {
+  std::string text = "(";
+  for (size_t i = 0; i < d.size(); ++i) text += (i ? ", " : "") + std::to_string(d[i]);
+  return text + ")";
 }
 
-// Leading (vmap) dimensions: the result's, and each operand's element offset per index.
-struct Leading {
-  std::vector<int64_t> extents;
-  int64_t count = 1;
-
-  Leading(ffi::Span<const int64_t> result_dims, size_t core_rank) {
-    for (size_t i = 0; i + core_rank < result_dims.size(); ++i) {
-      extents.push_back(result_dims[i]);
-      count *= result_dims[i];
-    }
+std::string TypeName(ffi::DataType type) {
+  switch (type) {
+    case ffi::DataType::F32: return "f32";
+    case ffi::DataType::BF16: return "bf16";
+    case ffi::DataType::F16: return "f16";
+    case ffi::DataType::F64: return "f64";
+    default: return "dtype #" + std::to_string(static_cast<int>(type));
   }
-  // Whether an operand of dims `d` (core rank `core`) has the result's leading dimensions,
-  // each of extent 1 (broadcast) or the result's.
-  bool Fits(ffi::Span<const int64_t> d, size_t core) const {
-    if (d.size() != extents.size() + core) return false;
-    for (size_t i = 0; i < extents.size(); ++i) {
-      if (d[i] != 1 && d[i] != extents[i]) return false;
-    }
-    return true;
-  }
-  // Element offset of leading index `index` in such an operand.
-  int64_t Offset(int64_t index, ffi::Span<const int64_t> d, size_t core) const {
-    int64_t stride = 1;
-    for (size_t i = extents.size(); i < d.size(); ++i) stride *= d[i];
-    int64_t offset = 0;
-    for (size_t i = extents.size(); i-- > 0;) {
-      const int64_t coordinate = index % extents[i];
-      index /= extents[i];
-      if (d[i] != 1) offset += coordinate * stride;
-      stride *= d[i];
-    }
-    return offset;
-  }
-};
-
-char* At(ffi::AnyBuffer buffer, int64_t elements) {
-  return static_cast<char*>(buffer.untyped_data()) +
-         elements * static_cast<int64_t>(ffi::ByteWidth(buffer.element_type()));
-}
-char* At(ffi::Result<ffi::AnyBuffer>& buffer, int64_t elements) {
-  return static_cast<char*>(buffer->untyped_data()) +
-         elements * static_cast<int64_t>(ffi::ByteWidth(buffer->element_type()));
 }
 
-ffi::Span<const int64_t> Dims(ffi::AnyBuffer b) { return b.dimensions(); }
-ffi::Span<const int64_t> Dims(ffi::Result<ffi::AnyBuffer>& b) { return b->dimensions(); }
-
-struct Attributes {
-  int64_t stride_h, stride_w, pad_top, pad_bottom, pad_left, pad_right;
-  int64_t dilation_h, dilation_w, groups, threads;
-};
-
-// The problem of activations x (.., N, H, W, C), weights (.., KH, KW, C/G, O) and output
-// (.., N, OH, OW, O), checked; an empty `error` means it is consistent.
-Problem MakeProblem(ffi::Span<const int64_t> x, ffi::Span<const int64_t> w,
-                    ffi::Span<const int64_t> y, const Attributes& a, bool bf16,
-                    bool bf16_out, std::string& error) {
-  Problem p{};
-  if (x.size() < 4 || w.size() < 4 || y.size() < 4) {
-    error = "operands must have rank >= 4";
-    return p;
+// An operand's dtype checked against the allowed ones; "" when it is one of them.
+std::string CheckType(const char* operand, ffi::DataType got,
+                      const std::vector<ffi::DataType>& allowed) {
+  for (ffi::DataType type : allowed) {
+    if (got == type) return "";
   }
-  auto back = [](ffi::Span<const int64_t> d, size_t i) { return d[d.size() - 4 + i]; };
-  p = Problem{back(x, 0), back(x, 1), back(x, 2), back(x, 3), back(y, 3), back(w, 0),
-              back(w, 1), back(y, 1), back(y, 2), a.stride_h, a.stride_w, a.pad_top,
-              a.pad_bottom, a.pad_left, a.pad_right, a.dilation_h, a.dilation_w, a.groups,
-              bf16, bf16_out};
-  if (p.groups < 1 || p.c % p.groups || p.o % p.groups || back(w, 2) != p.c / p.groups ||
-      back(w, 3) != p.o || back(y, 0) != p.n) {
-    error = "operand shapes do not match";
+  std::string names;
+  for (ffi::DataType type : allowed) names += (names.empty() ? "" : " or ") + TypeName(type);
+  return std::string(operand) + " must be " + names + ", got " + TypeName(got);
+}
+
+// The problem of activations x (N, H, W, C), weights (KH, KW, C/G, O), output (N, OH, OW, O)
+// and, where the call has one, bias (O); or the reason these shapes are not one convolution.
+std::optional<Problem> MakeProblem(ffi::Span<const int64_t> x, ffi::Span<const int64_t> w,
+                                   const ffi::Span<const int64_t>* b,
+                                   ffi::Span<const int64_t> y, const Attributes& a, bool bf16,
+                                   bool bf16_out, std::string& error) {
+  const std::string shapes = "x " + Shape(x) + ", w " + Shape(w) +
+                             (b ? ", bias " + Shape(*b) : "") + ", y " + Shape(y);
+  if (x.size() != 4 || w.size() != 4 || y.size() != 4 || (b && b->size() != 1)) {
+    error = "ranks must be x 4, w 4, bias 1, y 4, got " + shapes;
+    return std::nullopt;
+  }
+  if (a.groups < 1 || a.stride_h < 1 || a.stride_w < 1 || a.dilation_h < 1 ||
+      a.dilation_w < 1 || a.pad_top < 0 || a.pad_bottom < 0 || a.pad_left < 0 ||
+      a.pad_right < 0 || a.threads < 1) {
+    error = "strides, dilations, groups and threads must be >= 1 and paddings >= 0";
+    return std::nullopt;
+  }
+  const Problem p{x[0], x[1], x[2], x[3], y[3], w[0], w[1], y[1], y[2], a.stride_h,
+                  a.stride_w, a.pad_top, a.pad_bottom, a.pad_left, a.pad_right, a.dilation_h,
+                  a.dilation_w, a.groups, bf16, bf16_out, a.threads};
+  auto extent = [](int64_t in, int64_t pads, int64_t kernel, int64_t dilation,
+                   int64_t stride) {
+    const int64_t span = in + pads - dilation * (kernel - 1) - 1;
+    return span < 0 ? 0 : span / stride + 1;
+  };
+  if (p.c % p.groups || p.o % p.groups || w[2] != p.c / p.groups || w[3] != p.o ||
+      (b && (*b)[0] != p.o) || y[0] != p.n ||
+      p.oh != extent(p.h, p.pad_top + p.pad_bottom, p.kh, p.dilation_h, p.stride_h) ||
+      p.ow != extent(p.w, p.pad_left + p.pad_right, p.kw, p.dilation_w, p.stride_w) ||
+      p.oh < 1 || p.ow < 1) {
+    error = "shapes are not one convolution (groups " + std::to_string(a.groups) + "): " +
+            shapes;
+    return std::nullopt;
   }
   return p;
 }
 
-void SetThreads(ffi::ThreadPool& pool, int64_t threads) {
-  const int64_t count = threads > 0 ? threads : pool.num_threads();
-  if (count > 0) omp_set_num_threads(static_cast<int>(count));
-}
-
-bool IsBf16(ffi::AnyBuffer b) { return b.element_type() == ffi::DataType::BF16; }
-
-ffi::Error CheckTypes(std::initializer_list<ffi::DataType> got,
-                      std::initializer_list<ffi::DataType> want) {
-  if (std::vector<ffi::DataType>(got) != std::vector<ffi::DataType>(want)) {
-    return ffi::Error::InvalidArgument("onednn_conv: unexpected operand dtypes");
+// One custom call: the dtype checks' first failure, else the problem's cached primitive of T
+// run on `buffers` (in T's order) with its variant's threads.
+template <typename T>
+ffi::Error Execute(const char* what, std::initializer_list<std::string> type_errors,
+                   ffi::Span<const int64_t> x, ffi::Span<const int64_t> w,
+                   const ffi::Span<const int64_t>* b, ffi::Span<const int64_t> y,
+                   const Attributes& attributes, bool bf16, bool bf16_out,
+                   std::initializer_list<void*> buffers) {
+  const std::string prefix = std::string("onednn_conv ") + what + ": ";
+  for (const std::string& error : type_errors) {
+    if (!error.empty()) return ffi::Error::InvalidArgument(prefix + error);
+  }
+  std::string error;
+  const std::optional<Problem> p = MakeProblem(x, w, b, y, attributes, bf16, bf16_out, error);
+  if (!p) return ffi::Error::InvalidArgument(prefix + error);
+  try {
+    std::lock_guard<std::mutex> hold(Lock());
+    T& primitive = Cached<T>(*p);
+    ScopedThreads threads(primitive.variant.threads);
+    dnnl::stream stream(Engine());
+    primitive.Run(stream, std::data(buffers));
+    stream.wait();
+  } catch (const std::exception& e) {
+    return ffi::Error::Internal(prefix + e.what());
   }
   return ffi::Error::Success();
 }
 
-template <typename Body>
-ffi::Error Guarded(const char* what, Body body) {
-  try {
-    return body();
-  } catch (const dnnl::error& e) {
-    return ffi::Error::Internal(std::string("onednn_conv ") + what + ": " + e.what());
-  } catch (const std::exception& e) {
-    return ffi::Error::Internal(std::string("onednn_conv ") + what + ": " + e.what());
-  }
+constexpr ffi::DataType kF32 = ffi::DataType::F32, kBF16 = ffi::DataType::BF16;
+
+bool IsBf16(ffi::DataType type) { return type == kBF16; }
+
+// A result's dtypes for inputs of `in`: float32, or bf16 too for bf16 inputs.
+std::vector<ffi::DataType> OutputTypes(ffi::DataType in) {
+  return IsBf16(in) ? std::vector<ffi::DataType>{kF32, kBF16} : std::vector<ffi::DataType>{kF32};
 }
 
-Attributes Attrs(int64_t sh, int64_t sw, int64_t pt, int64_t pb, int64_t pl, int64_t pr,
-                 int64_t dh, int64_t dw, int64_t g, int64_t threads) {
-  return Attributes{sh, sw, pt, pb, pl, pr, dh, dw, g, threads};
+ffi::Error ConvForward(ffi::AnyBuffer x, ffi::AnyBuffer w, ffi::AnyBuffer b,
+                       ffi::Result<ffi::AnyBuffer> y, Attributes attributes) {
+  const ffi::DataType in = x.element_type(), out = y->element_type();
+  const ffi::Span<const int64_t> bias = b.dimensions();
+  const std::vector<ffi::DataType> outs = OutputTypes(in);
+  return Execute<Forward>(
+      "forward",
+      {CheckType("x", in, {kF32, kBF16}), CheckType("w", w.element_type(), {in}),
+       CheckType("bias", b.element_type(), {kF32}), CheckType("y", out, outs)},
+      x.dimensions(), w.dimensions(), &bias, y->dimensions(), attributes,
+      IsBf16(in), IsBf16(out), {x.untyped_data(), w.untyped_data(), b.untyped_data(),
+                                y->untyped_data()});
 }
 
-ffi::Error ConvForward(ffi::ThreadPool pool, ffi::AnyBuffer x, ffi::AnyBuffer w,
-                       ffi::AnyBuffer b, ffi::Result<ffi::AnyBuffer> y, int64_t stride_h,
-                       int64_t stride_w, int64_t pad_top, int64_t pad_bottom, int64_t pad_left,
-                       int64_t pad_right, int64_t dilation_h, int64_t dilation_w,
-                       int64_t groups, int64_t threads) {
-  return Guarded("forward", [&]() -> ffi::Error {
-    const auto in = x.element_type();
-    const bool bf16_out = y->element_type() == ffi::DataType::BF16;
-    if (auto e = CheckTypes({in, w.element_type(), b.element_type(), y->element_type()},
-                            {IsBf16(x) ? ffi::DataType::BF16 : ffi::DataType::F32, in,
-                             ffi::DataType::F32,
-                             IsBf16(x) ? y->element_type() : ffi::DataType::F32});
-        e.failure()) {
-      return e;
-    }
-    std::string error;
-    const Problem p = MakeProblem(Dims(x), Dims(w), Dims(y),
-                                  Attrs(stride_h, stride_w, pad_top, pad_bottom, pad_left,
-                                        pad_right, dilation_h, dilation_w, groups, threads),
-                                  IsBf16(x), bf16_out, error);
-    if (!error.empty()) return ffi::Error::InvalidArgument("onednn_conv forward: " + error);
-    const Leading leading(Dims(y), 4);
-    if (!leading.Fits(Dims(x), 4) || !leading.Fits(Dims(w), 4) || !leading.Fits(Dims(b), 1)) {
-      return ffi::Error::InvalidArgument("onednn_conv forward: leading dimensions");
-    }
-    std::lock_guard<std::mutex> hold(Lock());
-    SetThreads(pool, threads);
-    Forward& f = Cached<Forward>(p, kForward);
-    dnnl::stream stream(Engine());
-    WithThreads(f, [&] {
-      for (int64_t i = 0; i < leading.count; ++i) {
-        f.Run(stream, At(x, leading.Offset(i, Dims(x), 4)), At(w, leading.Offset(i, Dims(w), 4)),
-              At(b, leading.Offset(i, Dims(b), 1)), At(y, leading.Offset(i, Dims(y), 4)));
-      }
-      stream.wait();
-    });
-    return ffi::Error::Success();
-  });
+ffi::Error ConvBackwardData(ffi::AnyBuffer dy, ffi::AnyBuffer w, ffi::Result<ffi::AnyBuffer> dx,
+                            Attributes attributes) {
+  const ffi::DataType in = dy.element_type(), out = dx->element_type();
+  const std::vector<ffi::DataType> outs = OutputTypes(in);
+  return Execute<BackwardData>(
+      "backward data",
+      {CheckType("dy", in, {kF32, kBF16}), CheckType("w", w.element_type(), {in}),
+       CheckType("dx", out, outs)},
+      dx->dimensions(), w.dimensions(), nullptr, dy.dimensions(),
+      attributes, IsBf16(in), IsBf16(out),
+      {dy.untyped_data(), w.untyped_data(), dx->untyped_data()});
 }
 
-ffi::Error ConvBackwardData(ffi::ThreadPool pool, ffi::AnyBuffer dy, ffi::AnyBuffer w,
-                            ffi::Result<ffi::AnyBuffer> dx, int64_t stride_h, int64_t stride_w,
-                            int64_t pad_top, int64_t pad_bottom, int64_t pad_left,
-                            int64_t pad_right, int64_t dilation_h, int64_t dilation_w,
-                            int64_t groups, int64_t threads) {
-  return Guarded("backward data", [&]() -> ffi::Error {
-    const auto in = dy.element_type();
-    const bool bf16_out = dx->element_type() == ffi::DataType::BF16;
-    if (auto e = CheckTypes({in, w.element_type(), dx->element_type()},
-                            {IsBf16(dy) ? ffi::DataType::BF16 : ffi::DataType::F32, in,
-                             IsBf16(dy) ? dx->element_type() : ffi::DataType::F32});
-        e.failure()) {
-      return e;
-    }
-    std::string error;
-    const Problem p = MakeProblem(Dims(dx), Dims(w), Dims(dy),
-                                  Attrs(stride_h, stride_w, pad_top, pad_bottom, pad_left,
-                                        pad_right, dilation_h, dilation_w, groups, threads),
-                                  IsBf16(dy), bf16_out, error);
-    if (!error.empty()) {
-      return ffi::Error::InvalidArgument("onednn_conv backward data: " + error);
-    }
-    const Leading leading(Dims(dx), 4);
-    if (!leading.Fits(Dims(dy), 4) || !leading.Fits(Dims(w), 4)) {
-      return ffi::Error::InvalidArgument("onednn_conv backward data: leading dimensions");
-    }
-    std::lock_guard<std::mutex> hold(Lock());
-    SetThreads(pool, threads);
-    BackwardData& f = Cached<BackwardData>(p, kBackwardData);
-    dnnl::stream stream(Engine());
-    WithThreads(f, [&] {
-      for (int64_t i = 0; i < leading.count; ++i) {
-        f.Run(stream, At(dy, leading.Offset(i, Dims(dy), 4)),
-              At(w, leading.Offset(i, Dims(w), 4)), At(dx, leading.Offset(i, Dims(dx), 4)));
-      }
-      stream.wait();
-    });
-    return ffi::Error::Success();
-  });
-}
-
-ffi::Error ConvBackwardWeights(ffi::ThreadPool pool, ffi::AnyBuffer x, ffi::AnyBuffer dy,
+ffi::Error ConvBackwardWeights(ffi::AnyBuffer x, ffi::AnyBuffer dy,
                                ffi::Result<ffi::AnyBuffer> dw, ffi::Result<ffi::AnyBuffer> db,
-                               int64_t stride_h, int64_t stride_w, int64_t pad_top,
-                               int64_t pad_bottom, int64_t pad_left, int64_t pad_right,
-                               int64_t dilation_h, int64_t dilation_w, int64_t groups,
-                               int64_t threads) {
-  return Guarded("backward weights", [&]() -> ffi::Error {
-    const auto in = x.element_type();
-    if (auto e = CheckTypes({in, dy.element_type(), dw->element_type(), db->element_type()},
-                            {IsBf16(x) ? ffi::DataType::BF16 : ffi::DataType::F32, in,
-                             ffi::DataType::F32, ffi::DataType::F32});
-        e.failure()) {
-      return e;
-    }
-    std::string error;
-    const Problem p = MakeProblem(Dims(x), Dims(dw), Dims(dy),
-                                  Attrs(stride_h, stride_w, pad_top, pad_bottom, pad_left,
-                                        pad_right, dilation_h, dilation_w, groups, threads),
-                                  IsBf16(x), false, error);
-    if (!error.empty()) {
-      return ffi::Error::InvalidArgument("onednn_conv backward weights: " + error);
-    }
-    const Leading leading(Dims(dw), 4);
-    if (!leading.Fits(Dims(x), 4) || !leading.Fits(Dims(dy), 4) || !leading.Fits(Dims(db), 1)) {
-      return ffi::Error::InvalidArgument("onednn_conv backward weights: leading dimensions");
-    }
-    std::lock_guard<std::mutex> hold(Lock());
-    SetThreads(pool, threads);
-    BackwardWeights& f = Cached<BackwardWeights>(p, kBackwardWeights);
-    dnnl::stream stream(Engine());
-    WithThreads(f, [&] {
-      for (int64_t i = 0; i < leading.count; ++i) {
-        f.Run(stream, At(x, leading.Offset(i, Dims(x), 4)),
-              At(dy, leading.Offset(i, Dims(dy), 4)), At(dw, leading.Offset(i, Dims(dw), 4)),
-              At(db, leading.Offset(i, Dims(db), 1)));
-      }
-      stream.wait();
-    });
-    return ffi::Error::Success();
-  });
-}
-
-template <typename T>
-auto WithAttributes(T binding) {
-  return std::move(binding).template Attr<int64_t>("stride_h")
-      .template Attr<int64_t>("stride_w")
-      .template Attr<int64_t>("pad_top")
-      .template Attr<int64_t>("pad_bottom")
-      .template Attr<int64_t>("pad_left")
-      .template Attr<int64_t>("pad_right")
-      .template Attr<int64_t>("dilation_h")
-      .template Attr<int64_t>("dilation_w")
-      .template Attr<int64_t>("groups")
-      .template Attr<int64_t>("threads");
+                               Attributes attributes) {
+  const ffi::DataType in = x.element_type();
+  const ffi::Span<const int64_t> bias = db->dimensions();
+  return Execute<BackwardWeights>(
+      "backward weights",
+      {CheckType("x", in, {kF32, kBF16}), CheckType("dy", dy.element_type(), {in}),
+       CheckType("dw", dw->element_type(), {kF32}), CheckType("db", db->element_type(), {kF32})},
+      x.dimensions(), dw->dimensions(), &bias, dy.dimensions(), attributes,
+      IsBf16(in), false,
+      {x.untyped_data(), dy.untyped_data(), dw->untyped_data(), db->untyped_data()});
 }
 
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoalnetOnednnConvForward, ConvForward,
-                              WithAttributes(ffi::Ffi::Bind()
-                                                 .Ctx<ffi::ThreadPool>()
-                                                 .Arg<ffi::AnyBuffer>()
-                                                 .Arg<ffi::AnyBuffer>()
-                                                 .Arg<ffi::AnyBuffer>()
-                                                 .Ret<ffi::AnyBuffer>()));
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Attrs<Attributes>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoalnetOnednnConvBackwardData, ConvBackwardData,
-                              WithAttributes(ffi::Ffi::Bind()
-                                                 .Ctx<ffi::ThreadPool>()
-                                                 .Arg<ffi::AnyBuffer>()
-                                                 .Arg<ffi::AnyBuffer>()
-                                                 .Ret<ffi::AnyBuffer>()));
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Attrs<Attributes>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GoalnetOnednnConvBackwardWeights, ConvBackwardWeights,
-                              WithAttributes(ffi::Ffi::Bind()
-                                                 .Ctx<ffi::ThreadPool>()
-                                                 .Arg<ffi::AnyBuffer>()
-                                                 .Arg<ffi::AnyBuffer>()
-                                                 .Ret<ffi::AnyBuffer>()
-                                                 .Ret<ffi::AnyBuffer>()));
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Arg<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Ret<ffi::AnyBuffer>()
+                                  .Attrs<Attributes>());
 
 // Called from Python (ctypes) while tracing, before a convolution is routed here: builds the
 // three primitives of the problem (so that the first step does not pay for them) and writes
 // the kernels oneDNN chose, "forward;backward data;backward weights", into `info`.
 // `shape` is {n, h, w, c, o, kh, kw, oh, ow, stride_h, stride_w, pad_top, pad_bottom, pad_left,
-// pad_right, dilation_h, dilation_w, groups, bf16, bf16_out, threads}. Returns 0, or 1 with the reason in
-// `info` when oneDNN has no implementation.
+// pad_right, dilation_h, dilation_w, groups, bf16, bf16_out, threads}. Returns 0, or 1 with the
+// reason in `info` when oneDNN has no implementation.
 extern "C" int goalnet_onednn_conv_prepare(const int64_t* shape, char* info, int64_t size) {
   auto write = [&](const std::string& text) {
     if (size > 0) {
@@ -620,14 +496,15 @@ extern "C" int goalnet_onednn_conv_prepare(const int64_t* shape, char* info, int
     const Problem p{shape[0],  shape[1],  shape[2],  shape[3],  shape[4],  shape[5],  shape[6],
                     shape[7],  shape[8],  shape[9],  shape[10], shape[11], shape[12], shape[13],
                     shape[14], shape[15], shape[16], shape[17], shape[18] != 0,
-                    shape[19] != 0};
+                    shape[19] != 0, shape[20]};
+    if (p.threads < 1) {
+      write("threads must be >= 1");
+      return 1;
+    }
     std::lock_guard<std::mutex> hold(Lock());
-    if (shape[20] > 0) omp_set_num_threads(static_cast<int>(shape[20]));
-    const Forward& f = Cached<Forward>(p, kForward);
-    const BackwardData& d = Cached<BackwardData>(p, kBackwardData);
-    Problem weights_problem = p;  // the weight gradient is float32 whatever y's dtype
-    weights_problem.bf16_out = false;
-    const BackwardWeights& w = Cached<BackwardWeights>(weights_problem, kBackwardWeights);
+    const Forward& f = Cached<Forward>(p);
+    const BackwardData& d = Cached<BackwardData>(p);
+    const BackwardWeights& w = Cached<BackwardWeights>(p);
     auto name = [](const auto& primitive) {
       return std::string(primitive.desc.impl_info_str()) + "/" +
              std::to_string(primitive.variant.threads) + "t";
