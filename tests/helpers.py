@@ -6,12 +6,37 @@ import pathlib
 
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from goalnet_jax import checkpoints, geometry, models
 
 TINY_IMAGE_SIZE = (1080, 1920)
 TINY_SCALE = 0.05  # 54x96 -> canvas 64x96
 TINY_CANVAS = geometry.padded_size(*TINY_IMAGE_SIZE, TINY_SCALE)
+
+# The one rule for comparing TTST predictions of two compiled programs (a checkpoint and its
+# exported file, chunked and whole decoding, oneDNN's and XLA's convolutions, two batch sizes).
+# TTST goals are k-means centres of sampled pixels: the programs may round a distance
+# differently and so assign a pixel at a near-tie to the other centre, which moves that centre
+# by a few thousandths of a pixel (seen: 289.5217 against 289.5290 px on one CI machine, and
+# 529.8334 against 529.8405 on an AVX2-only EPYC), and the move carries into the decoded
+# centres and boxes. A tenth of an original pixel is well above such a move and far below the
+# distance between two goals of one track (tens to hundreds of pixels). A goal's probability
+# is the map's mass nearest to it, so the same flip moves one pixel's share of that mass
+# between two goals: at most the largest pixel's probability, under a hundredth on the maps of
+# these tests.
+GOAL_ATOL = 0.1  # original px: goals, centres, boxes
+PROBABILITY_ATOL = 0.01
+
+
+def assert_same_predictions(got, want, keys=('goals', 'centers', 'boxes', 'probabilities')):
+  """``got`` and ``want`` (mappings of arrays) equal under the rule above, for ``keys`` that
+  ``want`` has."""
+  for key in keys:
+    if key in want:
+      atol = PROBABILITY_ATOL if key == 'probabilities' else GOAL_ATOL
+      np.testing.assert_allclose(np.asarray(got[key]), np.asarray(want[key]), rtol=0,
+                                 atol=atol, err_msg=key)
 
 
 def make_workdir(path: pathlib.Path, *, with_bbox: bool = True, scene: str = 'none'

@@ -78,11 +78,10 @@ def _predict_in_fresh_process(path: pathlib.Path, tmp_path: pathlib.Path, **inpu
 
 
 def _assert_same_predictions(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> None:
-  # To float32 rounding, not bit for bit: the file holds XLA's convolutions, the checkpoint
-  # runs oneDNN's where they load, and the child sets XLA's convolution library for the file's
-  # canvas before its backend starts (a centre of ~1,500 px moves by a few ulps).
-  for key in ('goals', 'centers', 'boxes', 'probabilities'):
-    np.testing.assert_allclose(got[key], want[key], rtol=1e-6, atol=1e-4, err_msg=key)
+  # Two compiled programs (helpers.assert_same_predictions): the file holds XLA's
+  # convolutions, the checkpoint runs oneDNN's where they load, and the child sets XLA's
+  # convolution library for the file's canvas before its backend starts.
+  helpers.assert_same_predictions(got, want)
 
 
 def test_loads_without_flax_and_predicts_like_the_checkpoint(workdir, exported_file, tmp_path):
@@ -148,8 +147,7 @@ def test_scene_model_exports_with_scenes_as_an_input(tmp_path_factory, tmp_path,
                          '--num-samples', str(K), '--batch-size', '3', '--seed', '3']) == 0
     outputs[flag] = json.loads(out.read_text())['predictions']
   for want, got in zip(outputs['--checkpoint'], outputs['--exported']):
-    for key in ('goals', 'centers', 'boxes'):
-      np.testing.assert_allclose(got[key], want[key], rtol=1e-6, atol=1e-4, err_msg=key)
+    helpers.assert_same_predictions(got, want, keys=('goals', 'centers', 'boxes'))
 
   # Without flax or the model code, from the canvases predict makes of the frames.
   scenes = np.stack([predict.scene_canvas(cv2.cvtColor(cv2.imread(str(tmp_path / f)),
@@ -196,15 +194,13 @@ def test_predict_cli_exported_writes_the_checkpoint_json(workdir, exported_file,
     assert {k: v for k, v in got.items() if k != 'predictions'} == {
         k: v for k, v in want.items() if k != 'predictions'}
     assert [p['id'] for p in got['predictions']] == ['p0', 'p1', 'p2', 'p3', 'p4']
-  # To float32 rounding: the file holds XLA's convolutions, the checkpoint runs oneDNN's where
-  # they load (a box corner of ~900 px moves by a few ulps).
+  # Two compiled programs: the file holds XLA's convolutions, the checkpoint runs oneDNN's.
   for a, b in zip(want['predictions'], outputs['--exported', 3]['predictions']):
-    np.testing.assert_allclose(b['boxes'], a['boxes'], rtol=1e-6, atol=1e-4)
-    np.testing.assert_allclose(b['goals'], a['goals'], rtol=1e-6, atol=1e-4)
-  # A track's futures depend on its seed, not on the batch it is in (up to float rounding).
+    helpers.assert_same_predictions(b, a, keys=('boxes', 'goals'))
+  # A track's futures depend on its seed, not on the batch it is in (another program).
   for a, b in zip(outputs['--exported', 3]['predictions'],
                   outputs['--exported', 2]['predictions']):
-    np.testing.assert_allclose(b['boxes'], a['boxes'], rtol=1e-5, atol=1e-2)
+    helpers.assert_same_predictions(b, a, keys=('boxes', 'goals'))
 
 
 @pytest.mark.slow
@@ -224,8 +220,8 @@ def test_released_model_exports_to_the_same_boxes(tmp_path):
     assert predict.main([flag, str(model), '--input', str(tracks), '--output', str(out),
                          '--num-samples', str(K), '--batch-size', '2']) == 0
     results.append(json.loads(out.read_text())['predictions'])
-  for want, got in zip(*results):  # to float32 rounding, as in the test above
-    np.testing.assert_allclose(got['boxes'], want['boxes'], rtol=1e-6, atol=1e-4)
+  for want, got in zip(*results):  # two compiled programs, as in the test above
+    helpers.assert_same_predictions(got, want, keys=('boxes',))
 
 
 def test_several_platforms_lower_on_a_cpu_machine(workdir, tmp_path):
@@ -265,8 +261,8 @@ def test_files_exported_before_the_ranking_still_predict(workdir, tmp_path, monk
   assert sorted(out) == ['boxes', 'centers', 'goals']
   # The same futures as the checkpoint's, in another order.
   want = predict.Predictor(workdir, num_samples=K)(boxes, seeds=seeds)
-  np.testing.assert_allclose(np.sort(out['goals'][..., 0], axis=1),
-                             np.sort(want['goals'][..., 0], axis=1), rtol=1e-6)
+  helpers.assert_same_predictions({'goals': np.sort(out['goals'][..., 0], axis=1)},
+                                  {'goals': np.sort(want['goals'][..., 0], axis=1)})
   tracks = tmp_path / 'tracks.json'
   tracks.write_text(json.dumps({'image_size': list(helpers.TINY_IMAGE_SIZE),
                                 'tracks': [{'boxes': b.tolist()} for b in boxes]}))

@@ -17,12 +17,6 @@ import helpers
 IMAGE_SIZE = helpers.TINY_IMAGE_SIZE
 SCALE = helpers.TINY_SCALE
 CANVAS = helpers.TINY_CANVAS
-# TTST goals are k-means centres of sampled pixels. Two compiled programs may round a distance
-# differently and so assign a pixel at a near-tie to the other centre, which moves
-# that centre by a few thousandths of a pixel (a fresh-clone CI run: 289.5217 against 289.5290 px,
-# 1 of 24 values). A tenth of an original pixel is well above such a flip's move and far below
-# the distance between two goals of one track (tens to hundreds of pixels).
-GOAL_ATOL = 0.1
 
 
 def walking_tracks(n: int) -> np.ndarray:
@@ -70,9 +64,8 @@ def test_chunked_decode_and_box_fallback(predictor):
                                rel_threshold=predictor.rel_threshold, scale=SCALE,
                                canvas=CANVAS, decode_chunk=2)
   # The goals are drawn before any decoding, so chunking cannot move them; the two programs may
-  # still round them differently (see GOAL_ATOL), and a goal's move carries into its centres.
-  np.testing.assert_allclose(whole['goals'], chunked['goals'], rtol=0, atol=GOAL_ATOL)
-  np.testing.assert_allclose(whole['centers'], chunked['centers'], rtol=0, atol=GOAL_ATOL)
+  # still round them differently (helpers.GOAL_ATOL), and a goal's move carries into its centres.
+  helpers.assert_same_predictions(chunked, whole, keys=('goals', 'centers'))
   # Without a bbox module every box keeps the last observed size.
   size = np.asarray(chunked['boxes'][..., 2:] - chunked['boxes'][..., :2])
   last = obs[:, -1, 2:] - obs[:, -1, :2]
@@ -95,10 +88,10 @@ def test_futures_are_the_sampled_ones_most_probable_first(predictor):
   probabilities = np.asarray(sampling.goal_probabilities(logits, goals, ttst=True,
                                                          rel_threshold=predictor.rel_threshold))
   order = np.argsort(-probabilities, axis=1, kind='stable')
-  np.testing.assert_allclose(out['probabilities'],
-                             np.take_along_axis(probabilities, order, axis=1), rtol=1e-6)
   want_goals = np.take_along_axis(np.asarray(goals), order[..., None], axis=1) / SCALE
-  np.testing.assert_allclose(out['goals'], want_goals, rtol=0, atol=GOAL_ATOL)
+  helpers.assert_same_predictions(
+      out, {'probabilities': np.take_along_axis(probabilities, order, axis=1),
+            'goals': want_goals})
   assert (np.diff(out['probabilities'], axis=1) <= 0).all()
 
 
@@ -130,13 +123,14 @@ def test_one_future_readouts(workdir, predictor):
   futures = predictor(obs, rng=keys, num_samples=readouts.NUM_FUTURES)
   p = futures['probabilities'][:, :, None, None]
   top1 = one('top1')
-  for name in ('goals', 'centers', 'boxes'):
-    np.testing.assert_allclose(top1[name], futures[name][:, :1], rtol=1e-6, atol=1e-4)
+  # Another compiled program than the K futures': the rule for TTST outputs (helpers).
+  helpers.assert_same_predictions(top1, {name: futures[name][:, :1]
+                                         for name in ('goals', 'centers', 'boxes')})
   mean = one('mean')
-  np.testing.assert_allclose(mean['centers'][:, 0], (futures['centers'] * p).sum(1), atol=1e-3)
-  np.testing.assert_allclose(mean['boxes'][:, 0], (futures['boxes'] * p).sum(1), atol=1e-3)
-  np.testing.assert_allclose(one('mean_goal')['goals'][:, 0],
-                             (futures['goals'] * p[..., 0]).sum(1), rtol=1e-5)
+  helpers.assert_same_predictions(mean, {name: (futures[name] * p).sum(1, keepdims=True)
+                                         for name in ('centers', 'boxes')})
+  helpers.assert_same_predictions(
+      one('mean_goal'), {'goals': (futures['goals'] * p[..., 0]).sum(1, keepdims=True)})
   with pytest.raises(ValueError, match='readout'):
     predict.Predictor(workdir, num_samples=1, readout='median')
 

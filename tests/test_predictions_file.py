@@ -158,9 +158,8 @@ def test_predict_split_writes_what_evaluate_scores(synthetic_windows, tmp_path):
                        str(tmp_path / 'exported.npz')] + common) == 0
   with np.load(tmp_path / 'ckpt.npz') as ckpt, np.load(tmp_path / 'exported.npz') as exp:
     assert ckpt['boxes'].shape == (5, K, 45, 4)
-    # Two programs, so float32 rounding apart (a few ulps of ~1,000 px where the checkpoint's
-    # program was compiled at another optimisation level in an earlier test file).
-    np.testing.assert_allclose(exp['boxes'], ckpt['boxes'], rtol=1e-6, atol=1e-4)
+    # Two compiled programs (helpers.assert_same_predictions).
+    helpers.assert_same_predictions(exp, ckpt, keys=('boxes',))
     np.testing.assert_array_equal(ckpt['video'], synthetic_windows.video_ids[:5])
     np.testing.assert_array_equal(ckpt['frame'], synthetic_windows.scene_frames[:5])
     boxes = ckpt['boxes']
