@@ -114,10 +114,24 @@ def dot_peaks(iters: int) -> dict[str, float]:
           for name, dtype in (('f32_dot', jnp.float32), ('bf16_dot', jnp.bfloat16))}
 
 
+def runnable_paths() -> tuple[dict[str, tuple[Callable[..., jax.Array], Any]], dict[str, str]]:
+  """The ``PATHS`` this machine runs, and why each other one is skipped."""
+  paths, skipped = {}, {}
+  for name, (conv, dtype) in PATHS.items():
+    if name.startswith('onednn') and not onednn_conv.active():
+      skipped[name] = 'oneDNN convolutions do not load here (see the log)'
+    elif name.startswith('onednn') and not onednn_conv.dtype_supported(dtype == jnp.bfloat16):
+      skipped[name] = f'oneDNN has no {np.dtype(dtype).name} convolutions on this CPU'
+    else:
+      paths[name] = conv, dtype
+  return paths, skipped
+
+
 def benchmark(case_names: list[str], rounds: int, iters: int) -> dict[str, Any]:
   started, load_before = time.time(), list(os.getloadavg())
-  paths = {name: path for name, path in PATHS.items()
-           if name.startswith('xla') or onednn_conv.active()}
+  paths, skipped = runnable_paths()
+  for name, why in skipped.items():
+    print(f'skipped: {name} ({why})', file=sys.stderr, flush=True)
   peaks = [dot_peaks(iters=3)]
   rows, kernels = [], {}
   for case in case_names:
@@ -147,14 +161,14 @@ def benchmark(case_names: list[str], rounds: int, iters: int) -> dict[str, Any]:
           'rounds': rounds, 'iters': iters, 'load_average_before': load_before,
           'load_average_after': list(os.getloadavg()), 'wall_s': time.time() - started,
           'peaks_gflops_per_s': {k: max(p[k] for p in peaks) for k in peaks[0]},
-          'onednn_kernels': kernels, 'rows': rows}
+          'onednn_kernels': kernels, 'skipped': skipped, 'rows': rows}
 
 
 def train_worker(dtype: str, scale: str, iters: int) -> dict[str, Any]:
   """One train-step measurement in this process (``GOALNET_CONV`` set by the parent)."""
   from benchmarks import cases
   measured = cases.train_case('trajectory', scale, 8, dtype=dtype, iters=iters)
-  measured['onednn'] = onednn_conv.active()
+  measured['onednn'] = onednn_conv.active() and onednn_conv.dtype_supported(dtype == 'bfloat16')
   return measured
 
 
@@ -201,7 +215,9 @@ def markdown(result: dict[str, Any]) -> str:
           f'before, {result["load_average_after"][0]:.2f} after.\n\n'
           f'Peaks (2048^3 dot, best of start and end): float32 {peaks["f32_dot"]:.0f} GFLOP/s, '
           f'bf16 {peaks["bf16_dot"]:.0f} GFLOP/s.\n\n'
-          'Median over rounds (range of the round medians):\n\n'
+          + ''.join(f'Skipped {name}: {why}.\n\n'
+                    for name, why in result.get('skipped', {}).items())
+          + 'Median over rounds (range of the round medians):\n\n'
           + report.table(header, table_rows) + _train_markdown(result.get('train_step')))
 
 
@@ -213,7 +229,7 @@ def _train_markdown(rows: list[dict[str, Any]] | None) -> str:
     base = next(r for r in rows if r['scale'] == row['scale'] and r['dtype'] == 'float32'
                 and r['convolutions'] == 'xla')['samples_per_s']
     table_rows.append([row['scale'], row['dtype'], row['convolutions'] + (
-        '' if row['onednn'] or row['convolutions'] == 'xla' else ' (did not load)'),
+        '' if row['onednn'] or row['convolutions'] == 'xla' else ' (ran on XLA)'),
                        '{:.3g} ({:.3g}–{:.3g})'.format(row['samples_per_s'],
                                                       min(row['round_samples_per_s']),
                                                       max(row['round_samples_per_s'])),

@@ -13,7 +13,7 @@ import pytest
 
 from benchmarks import cases
 from benchmarks.vs_authors import cli, compare, inputs, machine, theirs
-from goalnet_jax import xla_defaults
+from goalnet_jax import onednn_conv, xla_defaults
 
 
 @pytest.mark.parametrize('text, expected', [
@@ -293,5 +293,6 @@ def test_our_worker_takes_its_dtype_and_reports_where_convolutions_go(convs, mon
   assert (result['dtype'], result['convs']) == ('bfloat16', convs)
   if convs == 'xla':
     assert result['onednn'] is False and result['onednn_version'] is None
-  else:  # oneDNN where it loads here; its version exactly when it does
-    assert result['onednn'] == bool(result['onednn_version'])
+  else:  # oneDNN where it loads here and has bf16 kernels; its version whenever it loads
+    assert result['onednn'] == (onednn_conv.active() and onednn_conv.dtype_supported(True))
+    assert bool(result['onednn_version']) == onednn_conv.active()

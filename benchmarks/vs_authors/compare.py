@@ -88,7 +88,11 @@ def _convolutions(name: str, entry: dict[str, Any]) -> str:
   if entry.get('onednn'):
     return f'oneDNN {entry.get("onednn_version")}'
   convs = entry.get('convs')
-  return 'XLA' if convs in (None, 'xla') else f'XLA (GOALNET_CONV={convs}: oneDNN did not load)'
+  if convs in (None, 'xla'):
+    return 'XLA'
+  if entry.get('onednn_version'):
+    return f'XLA (GOALNET_CONV={convs}: oneDNN has no {entry.get("dtype")} kernels on this CPU)'
+  return f'XLA (GOALNET_CONV={convs}: oneDNN did not load)'
 
 
 def _cpu_line(meta: dict[str, Any]) -> str:

@@ -17,12 +17,14 @@ def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
   from benchmarks import cases
   from goalnet_jax import onednn_conv
   dtype = spec.get('dtype', 'float32')
-  onednn = onednn_conv.active()  # where the model's convolutions go (before per-shape checks)
+  # Where the model's convolutions go (before per-shape checks): bf16 ones stay on XLA where
+  # oneDNN has no bf16 kernels on this CPU.
+  onednn = onednn_conv.active() and onednn_conv.dtype_supported(dtype == 'bfloat16')
   out: dict[str, Any] = {
       'jax': jax.__version__, 'flax': flax.__version__, 'python': platform.python_version(),
       'device_kind': jax.devices()[0].device_kind, 'xla_flags': os.environ.get('XLA_FLAGS', ''),
       'dtype': dtype, 'convs': onednn_conv.requested_route(), 'onednn': onednn,
-      'onednn_version': onednn_conv.version() if onednn else None}
+      'onednn_version': onednn_conv.version() if onednn_conv.active() else None}
   if 'train' in spec['cases']:
     entry = cases.train_case('trajectory', spec['scale_name'], spec['batch'], dtype=dtype,
                              iters=spec['steps'])
