@@ -1,5 +1,6 @@
-"""GoalNet in JAX/Flax. Importing the package sets the fast XLA:CPU defaults (``xla_defaults``)."""
+"""GoalNet in JAX/Flax.
 
-from goalnet_jax import xla_defaults
-
-xla_defaults.apply()
+Importing the package changes nothing in the process (``os.environ`` included): the entry
+points that run a model pick XLA:CPU's faster convolution library for its canvas
+(``xla_defaults.apply``) before JAX starts its backend.
+"""

@@ -35,6 +35,7 @@ from goalnet_jax import data_source
 from goalnet_jax import geometry
 from goalnet_jax import input_pipeline
 from goalnet_jax import models
+from goalnet_jax import xla_defaults
 
 INDEX_FILE = 'index.json'
 FEATURES_FILE = 'features.npy'
@@ -239,6 +240,7 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('--rotate90', action='store_true', help='also cache the allowed turns')
   parser.add_argument('--batch-size', type=int, default=8)
   args = parser.parse_args(argv)
+  xla_defaults.apply()  # the large-canvas library: the trunk runs at the records' scale
   from goalnet_jax import convert
   try:
     trunk = convert.load_trunk(args.trunk_weights)

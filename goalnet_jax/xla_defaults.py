@@ -13,13 +13,13 @@ canvas        scale            train step (Eigen)     TTST prediction (Eigen)
 288x480       0.25 (paper)     1.31x                  1.42x
 ============  ===============  =====================  ============================
 
-The demo's 32x64 (1/34) is smaller than 64x64. So importing ``goalnet_jax`` sets Eigen convolutions
-(the large-canvas default), and the entry points that know their canvas before their first
+The demo's 32x64 (1/34) is smaller than 64x64. Importing ``goalnet_jax`` changes no flag (nor
+anything else in ``os.environ``); the entry points that know their canvas before their first
 computation call ``apply(canvas)``: training (from its config), loading a model for inference
-(``checkpoints.load_for_inference``, used by ``evaluate``, ``predict`` and ``visualize``), the
-exported predictor, ``benchmarks.run`` and ``goalnet_jax.trunk_cache``. A convolution flag in the
-``XLA_FLAGS`` the process started with is the user's choice and is never changed. On GPU and TPU
-these flags do nothing.
+(``checkpoints.load_for_inference``, used by ``evaluate``, ``predict``, ``stream`` and
+``visualize``), the exported predictor, ``benchmarks.run`` and ``goalnet_jax.trunk_cache``. A
+convolution flag in the ``XLA_FLAGS`` the process started with is the user's choice and is never
+changed. On GPU and TPU these flags do nothing.
 
 Once a backend has started, ``apply`` leaves ``XLA_FLAGS`` alone: the backend has read it, and a
 changed value would only change the key of JAX's persistent compilation cache (so that the

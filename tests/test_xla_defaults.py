@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import textwrap
 
 import pytest
 
@@ -75,14 +76,28 @@ def _cli_xla_flags(tmp_path, args: list[str], xla_flags: str | None) -> str:
 BASELINE = ['--baseline', 'cv', '--dataset', 'synthetic', '--split', 'val']
 
 
-@pytest.mark.parametrize('users, expected', [
-    (None, EIGEN),
-    ('--xla_cpu_enable_fast_math=false', f'--xla_cpu_enable_fast_math=false {EIGEN}'),
-    (YNNPACK, YNNPACK),
-])
-def test_a_cli_process_runs_with_the_default_unless_the_user_set_the_flag(
-    tmp_path, users, expected):
-  assert _cli_xla_flags(tmp_path, BASELINE, users) == expected
+@pytest.mark.parametrize('users', [None, '--xla_cpu_enable_fast_math=false', YNNPACK])
+def test_a_cli_process_without_a_model_keeps_the_users_flags(tmp_path, users):
+  # Constant velocity runs no convolution: nothing picks a library for it.
+  assert _cli_xla_flags(tmp_path, BASELINE, users) == (users or '')
+
+
+def test_importing_the_package_leaves_the_environment_unchanged():
+  code = textwrap.dedent('''
+      import importlib, os, pkgutil
+      import cv2  # OpenCV's loader sets LD_LIBRARY_PATH when imported: its change, not ours
+      before = dict(os.environ)
+      import goalnet_jax
+      for module in pkgutil.iter_modules(goalnet_jax.__path__):
+        importlib.import_module(f'goalnet_jax.{module.name}')
+      changed = {k for k in set(before) | set(os.environ) if before.get(k) != os.environ.get(k)}
+      print(sorted(changed))
+  ''')
+  env = {k: v for k, v in os.environ.items() if k != 'XLA_FLAGS'}
+  out = subprocess.run([sys.executable, '-c', code], cwd=REPO_ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-3000:]
+  assert out.stdout.strip().splitlines()[-1] == '[]', out.stdout
 
 
 def test_evaluating_a_small_canvas_model_picks_ynnpack(tmp_path):
