@@ -77,7 +77,7 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from goalnet_jax import baselines, data_source, metrics, readouts, windows
+from goalnet_jax import baselines, data_source, metrics, readouts, sampling, windows
 from goalnet_jax.windows import OBSERVED_STEPS, Batch, split_windows
 
 COLUMNS = (('mse_15', 'MSE 0.5s'), ('mse_30', 'MSE 1.0s'), ('mse_45', 'MSE 1.5s'),
@@ -183,26 +183,18 @@ def predictions_batch_fn(boxes: np.ndarray) -> PredictBatch:
   return predict_batch
 
 
-def window_keys(seed: int, salt: int, index: jax.Array) -> jax.Array:
-  """(N,) sampling keys fold_in(fold_in(key(seed), salt), record index) of (N,) indices."""
-  base = jax.random.fold_in(jax.random.key(seed), salt)
-  return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(index, jnp.int32))
-
-
 def model_batch_fn(predictor, seed: int, decode_chunk: int = 20) -> PredictBatch:
-  """``PredictBatch`` of a ``predict.Predictor`` with ``window_keys`` (salt 0: best-of-K draws,
-  1: NLL draws). Draws of more than ``decode_chunk`` futures are decoded
+  """``PredictBatch`` of a ``predict.Predictor`` with ``sampling.window_seeds`` (salt 0: the
+  best-of-K draws, as ``predict --split`` draws them; 1: the NLL draws). Draws of more than ``decode_chunk`` futures are decoded
   ``gcd(K, decode_chunk)`` goals per call (``predict.decode_chunk_of``).
   """
-  keys_of = jax.jit(window_keys, static_argnums=(0, 1))
-
   def predict_batch(batch: Batch, num_samples: int, ttst: bool, salt: int) -> np.ndarray:
-    keys = keys_of(seed, salt, batch['index'])
+    seeds = sampling.window_seeds(seed, batch['index'], salt)
     scenes = batch.get('scene') if predictor.uses_scene else None
     if predictor.uses_scene and scenes is None:
       raise EvaluationError('the model uses the scene but the batches have none '
                             '(records built without clips?)')
-    return predictor(batch['boxes'][:, :OBSERVED_STEPS], scenes, rng=keys,
+    return predictor(batch['boxes'][:, :OBSERVED_STEPS], scenes, seeds=seeds,
                      num_samples=num_samples, ttst=ttst, decode_chunk=decode_chunk)['boxes']
 
   return predict_batch
@@ -317,9 +309,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   parser.add_argument('--merge', nargs='+', metavar='JSON',
                       help='add up the results of --shard 0/N ... N-1/N (no scoring)')
   parser.add_argument('--seed', type=int, default=0,
-                      help='goal-sampling keys: window r of the split (its record index) is '
-                      'sampled with fold_in(fold_in(key(SEED), 0 best-of-K or 1 NLL draws), r), '
-                      'as visualize --seed; not the track seeds of predict --seed (default 0)')
+                      help='goal-sampling seeds: window r of the split (its record index) is '
+                      'sampled with the key of seed sampling.prediction_seeds(SEED, [r]) (its '
+                      'NLL draws: ([r], [1])), as predict --seed and visualize --seed (default 0)')
   parser.add_argument('--output', help='output prefix for .json and .md')
   return parser.parse_args(argv)
 

@@ -42,9 +42,11 @@ thresholded goal map's mass). ``--num-samples 1`` is one deterministic future
 (``readouts.DEFAULT``), of probability 1. Files of an exported predictor written before the
 ranking give futures in sampling order and no ``probabilities``.
 
-Track (or window) i is predicted with the uint32 seed ``track_seeds(--seed, N)[i]`` and the key
-``sampling.seed_keys`` of it, as an exported predictor does: ``--checkpoint`` and ``--exported``
-write the same futures, and the other tracks of a batch change them only by float rounding.
+Track i of an input file (or the window of record i of a split) is predicted with the uint32
+seed ``sampling.prediction_seeds(--seed, [i])`` and the key ``sampling.seed_keys`` of it, as an
+exported predictor does: ``--checkpoint`` and ``--exported`` write the same futures, ``evaluate
+--checkpoint`` draws the same for a split's windows, and the other tracks of a batch change
+them only by float rounding.
 """
 
 from __future__ import annotations
@@ -393,12 +395,6 @@ class ExportedPredictor:
     return self.function(obs_boxes, seeds, scenes if self.uses_scene else None)
 
 
-def track_seeds(seed: int, count: int) -> np.ndarray:
-  """(count,) uint32 seeds of tracks 0…count-1: ``numpy.random.SeedSequence(seed)
-  .generate_state(count)``, so track i's seed depends on ``seed`` and ``i`` only."""
-  return np.random.SeedSequence(seed).generate_state(count, np.uint32)
-
-
 # --- Input file ----------------------------------------------------------------------------
 
 
@@ -508,15 +504,15 @@ def predict_file(predictor: Predictor | ExportedPredictor, input_path: str | pat
                  ) -> dict[str, Any]:
   """Predicts every track of an input file and writes the output JSON; returns it.
 
-  Track i is predicted with seed ``track_seeds(seed, N)[i]``, so a checkpoint and its export
-  give the same futures.
+  Track i is predicted with seed ``sampling.prediction_seeds(seed, [i])``, so a checkpoint and
+  its export give the same futures.
   """
   image_size, ids, boxes, scene_paths = load_input(input_path, need_scene=predictor.uses_scene)
   try:
     canvas = predictor.canvas(image_size)
   except PredictInputError as e:
     raise PredictInputError(f'{input_path}: {e}') from None
-  seeds = track_seeds(seed, len(ids))
+  seeds = sampling.prediction_seeds(seed, np.arange(len(ids)))
   predictions = []
   for start in tqdm.trange(0, len(ids), batch_size, desc='predict', unit='batch'):
     stop = min(start + batch_size, len(ids))
@@ -555,8 +551,9 @@ def predict_split(predictor: Predictor | ExportedPredictor, output_path: str | p
   (``windows.split_windows``; scenes only from records), in SPEC §2 order: all of them, the
   first ``max_windows`` or the ``subset`` drawn with ``subset_seed``
   (``windows.selected_records``: the windows ``evaluate --subset`` scores). The window of
-  record r is predicted with seed ``track_seeds(seed, N)[r]``, so its futures do not depend on
-  which others are selected.
+  record r is predicted with seed ``sampling.window_seeds(seed, [r])``, the seed of its best-of-K
+  draws in ``evaluate``, so its futures do not depend on which others are selected and
+  ``evaluate --predictions`` of the file scores what ``evaluate --checkpoint`` does.
 
   Raises:
     PredictInputError: a scene model without records.
@@ -565,7 +562,6 @@ def predict_split(predictor: Predictor | ExportedPredictor, output_path: str | p
   split_windows = windows.split_windows(dataset, split, data_root=data_root, data_dir=data_dir)
   records = windows.selected_records(len(split_windows), subset=subset, subset_seed=subset_seed,
                                      max_windows=max_windows)
-  seeds = track_seeds(seed, len(split_windows))
   if predictor.uses_scene:
     from goalnet_jax import input_pipeline
     if data_root is not None or data_dir is None:
@@ -584,7 +580,7 @@ def predict_split(predictor: Predictor | ExportedPredictor, output_path: str | p
     valid = np.asarray(batch['mask'], bool) & (index >= 0)
     # Padding rows borrow record 0's seed; their futures are dropped.
     out = predictor(np.asarray(batch['boxes'][:, :OBSERVED_STEPS]), batch.get('scene'),
-                    seeds=seeds[np.where(valid, index, 0)])
+                    seeds=sampling.window_seeds(seed, np.where(valid, index, -1)))
     boxes[np.searchsorted(records, index[valid])] = out['boxes'][valid]
   windows.write_predictions(output_path, boxes, split_windows.video_ids[records],
                             split_windows.ped_ids[records], split_windows.scene_frames[records])
@@ -692,9 +688,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--ttst-threshold', type=float, help=TTST_THRESHOLD_HELP)
   parser.add_argument('--batch-size', type=int, default=8)
   parser.add_argument('--seed', type=int, default=0,
-                      help='goal-sampling seeds: track (or window) i of N is sampled with the '
-                      'key of seed track_seeds(SEED, N)[i], as an exported file is called '
-                      '(default 0)')
+                      help='goal-sampling seeds: track (or record) i is sampled with the key '
+                      'of seed sampling.prediction_seeds(SEED, [i]), as an exported file is '
+                      'called and evaluate --checkpoint draws (default 0)')
   parser.add_argument('--decode-chunk', type=int, help=DECODE_CHUNK_HELP)
   args = parser.parse_args(argv)
   from data_prep import common as data_common

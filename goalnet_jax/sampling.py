@@ -32,7 +32,8 @@ and the goals.
 Goals are (x, y) = (column, row) in heatmap pixels. Everything is a pure function of arrays and
 keys; one call handles a whole batch (vmap over samples, ``lax.while_loop`` for k-means).
 Every map has its own key, so a sample's goals do not depend on the batch it is in;
-``seed_keys`` makes those keys from plain integer seeds, one per track.
+``seed_keys`` makes those keys from plain integer seeds, one per track, and
+``prediction_seeds`` those seeds from the user's seed and what names the prediction.
 
 Differences from ``kmeans_pytorch``: an empty cluster keeps its previous centre (instead of
 jumping to a random sample every iteration, which can keep the loop from ever converging when
@@ -43,9 +44,11 @@ maps; they are harmless for best-of-K.
 from __future__ import annotations
 
 import functools
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from goalnet_jax import heatmaps
 
@@ -55,6 +58,37 @@ KMEANS_MAX_ITER = 1000
 # Named, not the process default (``jax_default_prng_impl``): an exported predictor and a
 # checkpoint must turn the same seed into the same key wherever they run.
 SEED_KEY_IMPL = 'threefry2x32'
+
+
+def prediction_seeds(seed: int, *ids: Sequence[int] | np.ndarray) -> np.ndarray:
+  """(N,) uint32 seeds, one per row of the (N,) ``ids``: ``numpy.random.SeedSequence([seed,
+  ids[0][n], ids[1][n], ...]).generate_state(1)[0]``.
+
+  The one rule from a user's ``--seed`` to every prediction's sampling key (``seed_keys``):
+  ``predict`` gives track i of an input file the ids (i,) and the window of record r of a split
+  (r,), ``evaluate`` and training's score give window r the same (``window_seeds``), and the
+  stream gives track t at frame f (t, f). So a prediction's futures depend on its seed and its
+  ids only, never on the batch or selection it is in, and every path draws the same futures for
+  the same window.
+  """
+  columns = np.broadcast_arrays(*[np.asarray(i, np.int64) for i in ids])
+  return np.array([np.random.SeedSequence([seed, *map(int, row)]).generate_state(1, np.uint32)[0]
+                   for row in zip(*columns)], np.uint32).reshape(-1)
+
+
+# A window's draws: its best-of-K futures, or the KDE-NLL's many futures (another stream).
+BEST_OF_K, NLL_DRAWS = 0, 1
+
+
+def window_seeds(seed: int, index: Sequence[int] | np.ndarray, draws: int = BEST_OF_K
+                 ) -> np.ndarray:
+  """(N,) seeds of windows of record indices ``index``: ``prediction_seeds(seed, r)`` for the
+  best-of-K draws (those ``predict --split`` writes), ``prediction_seeds(seed, r, draws)`` for
+  the others. A padding row of a batch (index < 0) borrows record 0's seed."""
+  index = np.maximum(np.asarray(index, np.int64).reshape(-1), 0)
+  if draws == BEST_OF_K:
+    return prediction_seeds(seed, index)
+  return prediction_seeds(seed, index, np.full_like(index, draws))
 
 
 @jax.jit

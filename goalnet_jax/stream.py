@@ -21,9 +21,9 @@
 * All tracks of a frame go through one jitted call whose batch is padded to the next of
   ``batch_sizes`` (then to multiples of the largest): a changing number of tracks reuses a few
   compiled shapes.
-* Track ``i`` predicted at frame ``f`` gets the uint32 seed ``prediction_seeds(seed, [i], [f])``
-  (``numpy.random.SeedSequence([seed, i, f])``), so its futures do not depend on the other tracks
-  or on when the stream started; ``Predictor`` gives the same futures for the same 15 boxes and
+* Track ``i`` predicted at frame ``f`` gets the uint32 seed
+  ``sampling.prediction_seeds(seed, [i], [f])`` (``numpy.random.SeedSequence([seed, i, f])``),
+  so its futures do not depend on the other tracks or on when the stream started; ``Predictor`` gives the same futures for the same 15 boxes and
   seed.
 * ``deterministic=True``: one future per track (``readouts.DEFAULT``'s, the soft-argmax goal),
   the low-latency mode. ``predict_every=n``: predict only at frames divisible by n (boxes are
@@ -70,13 +70,6 @@ DEFAULT_NUM_SAMPLES = 20
 
 class StreamError(ValueError):
   """Unusable stream input; the message is one line naming the file, line, frame or track."""
-
-
-def prediction_seeds(seed: int, track_ids: Sequence[int], frames: Sequence[int]) -> np.ndarray:
-  """(N,) uint32 seeds of tracks ``track_ids`` predicted at ``frames``:
-  ``numpy.random.SeedSequence([seed, id, frame]).generate_state(1)``."""
-  return np.array([np.random.SeedSequence([seed, int(i), int(f)]).generate_state(1, np.uint32)[0]
-                   for i, f in zip(track_ids, frames)], np.uint32)
 
 
 def is_frame_rate(fps: float) -> bool:
@@ -243,7 +236,7 @@ class StreamingPredictor:
       del track.frames[0], track.boxes[0]
 
   def _predict(self, frame: int, ready: list[int]) -> dict[int, Future]:
-    from goalnet_jax import predict
+    from goalnet_jax import predict, sampling
     length = max(len(self._tracks[i].frames) for i in ready)
     # Short histories are padded in front with their first box (see tracks.interpolate).
     pad = lambda values: [values[0]] * (length - len(values)) + values
@@ -256,7 +249,7 @@ class StreamingPredictor:
     ready, obs = [i for i, ok in zip(ready, inside) if ok], obs[inside]
     if not ready:
       return {}
-    seeds = prediction_seeds(self.seed, ready, [frame] * len(ready))
+    seeds = sampling.prediction_seeds(self.seed, ready, [frame] * len(ready))
     rows = np.minimum(np.arange(padded_batch_size(len(ready), self.batch_sizes)),
                       len(ready) - 1)  # padding rows repeat the last track; dropped below
     out = self.predictor(obs[rows], seeds=seeds[rows], **self._call_options)
@@ -453,7 +446,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                       help='one future per track (the goal-map readout of predict '
                       '--num-samples 1): lowest latency')
   parser.add_argument('--seed', type=int, default=0,
-                      help='track i at frame f gets the seed SeedSequence([SEED, i, f])')
+                      help='track i at frame f gets the seed '
+                      'sampling.prediction_seeds(SEED, [i], [f])')
   parser.add_argument('--predict-every', type=int, default=1,
                       help='predict at frames divisible by N only')
   parser.add_argument('--max-gap', type=float, default=DEFAULT_MAX_GAP_S,

@@ -26,6 +26,7 @@ from goalnet_jax import evaluate
 from goalnet_jax import input_pipeline
 from goalnet_jax import parallel
 from goalnet_jax import predict
+from goalnet_jax import sampling
 from goalnet_jax import steps
 from goalnet_jax import windows
 from goalnet_jax.training_common import TrainingError
@@ -93,7 +94,7 @@ def score(variables: dict[str, Any], model, config: ml_collections.ConfigDict,
 
   def predict_batch(batch, num_samples, ttst, salt):
     scene = jnp.asarray(batch['scene']) if config.model.scene != 'none' else None
-    keys = evaluate.window_keys(0, salt, batch['index'])
+    keys = sampling.seed_keys(sampling.window_seeds(0, batch['index'], salt))
     observed = jnp.asarray(batch['boxes'][:, :windows.OBSERVED_STEPS])
     return predict.predict_fn(model, variables, None, observed, scene, keys,
                               num_samples=num_samples, ttst=ttst,

@@ -322,10 +322,10 @@ def from_checkpoint(checkpoint: str, windows: Sequence[int], out_dir: str | path
                     ttst_threshold: float | None = None, seed: int = 0,
                     goal_heatmap: bool = False) -> list[pathlib.Path]:
   """Predicts and draws the given windows (record indices) of a split (with the step-45 goal
-  heatmap under the tracks when ``goal_heatmap``). Window r is sampled with
-  ``evaluate.window_keys(seed, 0, r)``, the key of its best-of-K draws in ``evaluate``; TTST's
+  heatmap under the tracks when ``goal_heatmap``). Window r is sampled with the seed
+  ``sampling.window_seeds(seed, [r])`` of its best-of-K draws in ``evaluate``; TTST's
   threshold is ``ttst_threshold`` (None: the model's dataset setting)."""
-  from goalnet_jax import evaluate, predict
+  from goalnet_jax import predict, sampling
   from goalnet_jax.windows import annotation_windows
   predict.check_ttst_threshold(ttst_threshold, VisualizeError)
   predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst, seed=seed,
@@ -347,7 +347,7 @@ def from_checkpoint(checkpoint: str, windows: Sequence[int], out_dir: str | path
   for index, boxes, scene in items:
     scenes = None if scene is None else np.asarray(scene)[None]
     obs = np.asarray(boxes[None, :15], np.float32)
-    out = predictor(obs, scenes, rng=evaluate.window_keys(seed, 0, np.array([index])))
+    out = predictor(obs, scenes, seeds=sampling.window_seeds(seed, [index]))
     scene_bgr = None
     if scene is not None:
       scene_bgr = cv2.cvtColor(_frame_part(scene, predictor.scale, (height, width)),
@@ -383,9 +383,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--ttst-threshold', type=float,
                       help=f'with --checkpoint: {predict.TTST_THRESHOLD_HELP}')
   parser.add_argument('--seed', type=int, default=0,
-                      help='with --checkpoint: window r (record index) is sampled with '
-                      'fold_in(fold_in(key(SEED), 0), r), the best-of-K draws of evaluate --seed '
-                      'SEED (default 0)')
+                      help='with --checkpoint: window r (record index) is sampled with the key '
+                      'of seed sampling.prediction_seeds(SEED, [r]), the best-of-K draws of '
+                      'evaluate --seed SEED (default 0)')
   parser.add_argument('--goal-heatmap', action='store_true',
                       help='with --checkpoint: the step-45 goal heatmap under the tracks')
   args = parser.parse_args(argv)

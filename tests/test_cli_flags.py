@@ -64,11 +64,10 @@ def test_ttst_threshold_and_seed_say_the_same_everywhere(capsys):
   for name, text in texts.items():
     assert "never sample goal pixels below this times the map's maximum" in _flag_help(
         text, '--ttst-threshold'), name
-  # --seed: track seeds in predict; the window keys of evaluate's published figures in
-  # evaluate and visualize, which draw the same futures for a window.
-  assert 'track_seeds(SEED, N)[i]' in _flag_help(texts['predict'], '--seed')
-  for name in ('evaluate', 'visualize'):
-    assert 'fold_in(fold_in(key(SEED), 0' in _flag_help(texts[name], '--seed'), name
+  # --seed: one rule everywhere (predict, evaluate and visualize draw the same futures for a
+  # window), named the same way in every help text.
+  for name in ('predict', 'evaluate', 'visualize'):
+    assert 'sampling.prediction_seeds(SEED, [' in _flag_help(texts[name], '--seed'), name
   assert visualize.main(['--checkpoint', 'unused', '--ttst-threshold', '1.5',
                          '--out-dir', 'unused']) == 2
   assert capsys.readouterr().err.strip() == 'error: --ttst-threshold must be in [0, 1), got 1.5'

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from goalnet_jax import export, exported, predict, readouts
+from goalnet_jax import export, exported, predict, readouts, sampling
 
 import helpers
 from conftest import REPO_ROOT
@@ -129,7 +129,7 @@ def test_scene_model_exports_with_scenes_as_an_input(tmp_path_factory, tmp_path,
   h, w = helpers.TINY_CANVAS
   assert [(str(a.dtype), str(a.shape)) for a in loaded.exported.in_avals] == [
       ('float32', '(N, 15, 4)'), ('uint8', f'(N, {h}, {w}, 3)'), ('uint32', '(N,)')]
-  boxes, seeds = walking_tracks(3), predict.track_seeds(3, 3)
+  boxes, seeds = walking_tracks(3), sampling.prediction_seeds(3, np.arange(3))
   with pytest.raises(ValueError, match='uses the scene'):
     loaded(boxes, seeds)
   with pytest.raises(ValueError, match=rf'scenes: expected uint8 of shape \(3, {h}, {w}, 3\)'):
@@ -256,7 +256,7 @@ def test_files_exported_before_the_ranking_still_predict(workdir, tmp_path, monk
   exported.write(path, metadata, serialized)
   old = exported.load(path)
   assert old.ranked is False and old.metadata['readout'] == 'soft_argmax'
-  boxes, seeds = walking_tracks(3), predict.track_seeds(0, 3)
+  boxes, seeds = walking_tracks(3), sampling.prediction_seeds(0, np.arange(3))
   out = old(boxes, seeds)
   assert sorted(out) == ['boxes', 'centers', 'goals']
   # The same futures as the checkpoint's, in another order.
@@ -279,8 +279,8 @@ def test_one_future_exports_the_default_readout(workdir, tmp_path):
   loaded = exported.load(path)
   assert loaded.num_samples == 1 and loaded.metadata['readout'] == readouts.DEFAULT
   boxes = walking_tracks(3)
-  got = loaded(boxes, predict.track_seeds(0, 3))
-  want = predict.Predictor(workdir, num_samples=1)(boxes, seeds=predict.track_seeds(0, 3))
+  got = loaded(boxes, sampling.prediction_seeds(0, np.arange(3)))
+  want = predict.Predictor(workdir, num_samples=1)(boxes, seeds=sampling.prediction_seeds(0, np.arange(3)))
   _assert_same_predictions(got, want)
   assert (got['probabilities'] == 1).all()
 

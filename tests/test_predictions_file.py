@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goalnet_jax import evaluate, export, metrics, predict
+from goalnet_jax import evaluate, export, metrics, predict, sampling
 from goalnet_jax.windows import annotation_split, random_subset
 
 import helpers
@@ -163,9 +163,9 @@ def test_predict_split_writes_what_evaluate_scores(synthetic_windows, tmp_path):
     np.testing.assert_array_equal(ckpt['video'], synthetic_windows.video_ids[:5])
     np.testing.assert_array_equal(ckpt['frame'], synthetic_windows.scene_frames[:5])
     boxes = ckpt['boxes']
-  # Window i has seed track_seeds(1, N)[i], as the JSON path gives track i.
+  # Window i has seed prediction_seeds(1, [i]), as the JSON path gives track i.
   want = predict.Predictor(workdir, num_samples=K)(
-      synthetic_windows.boxes[:3, :15], seeds=predict.track_seeds(1, 5)[:3])
+      synthetic_windows.boxes[:3, :15], seeds=sampling.prediction_seeds(1, np.arange(3)))
   np.testing.assert_allclose(boxes[:3], want['boxes'], rtol=0, atol=1e-4)
   assert evaluate.main(['--predictions', str(tmp_path / 'ckpt.npz'), '--dataset', 'synthetic',
                         '--max-windows', '5', '--output', str(tmp_path / 'scored')]) == 0
@@ -175,6 +175,14 @@ def test_predict_split_writes_what_evaluate_scores(synthetic_windows, tmp_path):
   assert result['num_windows'] == 5
   for key in metrics.TRAJECTORY_METRICS:
     np.testing.assert_allclose(result[key], float(direct[key]), rtol=1e-5, err_msg=key)
+  # One seed rule: evaluate --checkpoint at the same seed draws the same futures, so it prints
+  # the file's figures to the digit.
+  assert evaluate.main(['--checkpoint', str(workdir), '--num-samples', str(K), '--nll-samples',
+                        '0', '--output', str(tmp_path / 'direct')] + common) == 0
+  printed = lambda prefix: prefix.with_suffix('.md').read_text().splitlines()[2].split('|')[2:]
+  assert printed(tmp_path / 'direct') == printed(tmp_path / 'scored')
+  np.testing.assert_allclose([scores(tmp_path / 'direct')[k] for k in metrics.TRAJECTORY_METRICS],
+                             [result[k] for k in metrics.TRAJECTORY_METRICS], rtol=1e-6)
 
 
 def test_predict_split_subset_is_what_evaluate_subset_scores(synthetic_windows, tmp_path):
@@ -191,12 +199,12 @@ def test_predict_split_subset_is_what_evaluate_subset_scores(synthetic_windows, 
   with np.load(tmp_path / 'subset.npz') as got:
     np.testing.assert_array_equal(got['ped'], synthetic_windows.ped_ids[records])
     boxes = got['boxes']
-  # Record r keeps its seed track_seeds(1, N)[r], whichever windows are drawn with it. The
+  # Record r keeps its seed window_seeds(1, [r]), whichever windows are drawn with it. The
   # check predicts in the command's batches of 3, the second one padded (its compiled program).
   predictor = predict.Predictor(workdir, num_samples=K)
   take = np.minimum(np.arange(6), 3)
   obs = synthetic_windows.boxes[records, :15][take]
-  seeds = predict.track_seeds(1, len(synthetic_windows))[records][take]
+  seeds = sampling.window_seeds(1, records)[take]
   want = np.concatenate([predictor(obs[i:i + 3], seeds=seeds[i:i + 3])['boxes']
                          for i in (0, 3)])[:4]
   np.testing.assert_allclose(boxes, want, rtol=1e-6, atol=0)

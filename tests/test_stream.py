@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from goalnet_jax import stream_demo
-from goalnet_jax import predict, stream, tracks
+from goalnet_jax import predict, sampling, stream, tracks
 
 import helpers
 
@@ -139,10 +139,10 @@ def test_padded_batch_sizes_and_seeds():
   sizes = (1, 4, 8)
   assert [stream.padded_batch_size(n, sizes) for n in (1, 2, 4, 5, 8, 9, 17)] == [
       1, 4, 4, 8, 8, 16, 24]
-  seeds = stream.prediction_seeds(0, [1, 2, 1, 1], [10, 10, 11, 10])
+  seeds = sampling.prediction_seeds(0, [1, 2, 1, 1], [10, 10, 11, 10])
   assert seeds.dtype == np.uint32 and len(set(seeds[:3].tolist())) == 3
   assert seeds[3] == seeds[0]
-  assert stream.prediction_seeds(1, [1], [10])[0] != seeds[0]
+  assert sampling.prediction_seeds(1, [1], [10])[0] != seeds[0]
 
 
 def test_prediction_record_with_and_without_probabilities():
@@ -220,7 +220,7 @@ def test_stream_gaps_restarts_and_seeds(tiny):
   call = recorder.calls[list(predicted).index(27)]
   np.testing.assert_allclose(call['obs'][1], walker(1, np.arange(13, 28)) + 700.0,
                              rtol=1e-6)
-  np.testing.assert_array_equal(call['seeds'][:2], stream.prediction_seeds(0, [0, 1], [27, 27]))
+  np.testing.assert_array_equal(call['seeds'][:2], sampling.prediction_seeds(0, [0, 1], [27, 27]))
   # Each track's futures are Predictor's on its own window and seed, whatever else is in the
   # batch (here: the track 4 times).
   alone = tiny(call['obs'][[1, 1, 1, 1]], seeds=call['seeds'][[1, 1, 1, 1]])
@@ -443,7 +443,7 @@ def test_replay_jaad_test_tracks_equals_predictor(jaad_root, tiny):
   obs = np.array([[track_boxes[i][f - 14 + t] for t in range(15)] for i, f in windows_seen],
                  np.float32)
   ids, frames = zip(*windows_seen)
-  seeds = stream.prediction_seeds(3, ids, frames)
+  seeds = sampling.prediction_seeds(3, ids, frames)
   # In batches of 4 (the last one padded), a shape the stream compiled already.
   want = {'boxes': [], 'goals': []}
   for start in range(0, len(obs), 4):
