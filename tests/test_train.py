@@ -380,6 +380,37 @@ def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path
     assert mngr.latest_step() == 5
 
 
+def _train_in_a_fresh_process(data_dir, workdir, steps: int) -> list[dict]:
+  """``small_config``'s run through the CLI, stopped after ``steps`` updates (checkpoints every
+  3); the logged training lines (loss, gradient norm, learning rate) of every update."""
+  overrides = {'stage': 'goalnet', 'data.data_dir': data_dir, 'data.build_if_missing': False,
+               'data.scale': 1 / 64, 'data.train_split': 'test', 'train.batch_size': 4,
+               'train.warmup_steps': 2, 'train.log_every': 1, 'train.checkpoint_every': 3,
+               'train.num_train_steps': steps}
+  result = subprocess.run(
+      [sys.executable, '-m', 'goalnet_jax.train', '--config', 'configs/demo.py', '--workdir',
+       str(workdir)] + [f'--config.{k}={v}' for k, v in overrides.items()],
+      cwd=REPO_ROOT, capture_output=True, text=True, timeout=600)
+  assert result.returncode == 0, result.stderr[-3000:]
+  lines = [json.loads(l) for l in (workdir / 'metrics.jsonl').read_text().splitlines()]
+  return [{k: l[k] for k in ('step', 'train_loss', 'grad_norm', 'lr')} for l in lines
+          if 'train_loss' in l]
+
+
+def test_fresh_processes_and_a_resume_in_one_train_bit_identically(data_dir, tmp_path):
+  """Same seed, same machine: two fresh processes log the same losses and gradient norms and
+  end with the same parameters, to the bit, and so does a run stopped and resumed in a third
+  process (oneDNN's convolutions included: their threads and kernels are a rule of the shape,
+  not a timing, csrc/onednn_conv.cc)."""
+  whole = _train_in_a_fresh_process(data_dir, tmp_path / 'whole', 6)
+  first = _train_in_a_fresh_process(data_dir, tmp_path / 'resumed', 3)
+  resumed = _train_in_a_fresh_process(data_dir, tmp_path / 'resumed', 6)
+  assert [l['step'] for l in whole] == list(range(1, 7)), whole
+  assert first + [l for l in resumed if l['step'] > 3] == whole
+  jax.tree.map(np.testing.assert_array_equal, _params(tmp_path / 'whole', 6),
+               _params(tmp_path / 'resumed', 6))
+
+
 def test_config_typo_is_an_error_naming_the_key():
   result = subprocess.run(
       [sys.executable, '-m', 'goalnet_jax.train', '--config.train.bach_size=3'],
