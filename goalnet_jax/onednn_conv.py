@@ -6,8 +6,9 @@ runs on, AMX, AVX512-BF16, AVX-512 or AVX2 code (docs/performance.md has the mea
 ``conv2d`` runs one NHWC x HWIO convolution (any kernel size, stride, padding, dilation and
 group count) on oneDNN's forward, backward-data and backward-weights primitives
 (``csrc/onednn_conv.cc``): float32, or bfloat16 inputs and weights with float32 accumulation and
-a float32 result. It is a ``jax.custom_vjp`` and works under ``jit``, ``grad``, ``vmap`` and
-``shard_map``.
+a float32 result. It is a ``jax.custom_vjp`` and works under ``jit``, ``grad``, ``vmap`` (one
+call per batched element, ``vmap_method='sequential'``) and ``shard_map``. The C++ side checks
+every operand's dtype and shape itself and refuses anything else by name.
 
 Which path runs (``$GOALNET_CONV``, read once per process, or ``route(...)``):
 
@@ -29,8 +30,9 @@ count, compute the same bits. Across CPU kinds oneDNN picks other kernels, which
 order.
 
 Nothing here raises because a machine lacks the wheel, a compiler or a supported CPU: the
-library that cannot be built or loaded, or a convolution oneDNN has no kernel for, leaves XLA's
-convolution in place with one logged line saying why. ``goalnet_jax.export`` traces with
+library that cannot be built or loaded (tried once per process), a dtype oneDNN has no kernels
+for on this CPU (bf16 without AVX-512), or a shape it has none for, leaves XLA's convolution in
+place with one logged line per process saying why. ``goalnet_jax.export`` traces with
 ``route('xla')``, so an exported file holds only XLA convolutions and runs anywhere.
 
 oneDNN comes from the PyPI wheels ``onednn-cpu-gomp`` (``libdnnl.so.3``) and
