@@ -1,15 +1,19 @@
-"""Weights in the authors' PyTorch layout <-> Flax variables of ``GoalNet`` and ``BBoxWH``.
+"""Weights in the authors' PyTorch layout <-> Flax variables of ``GoalNet``, ``GoalNetDet`` and
+``BBoxWH``.
 
 The official state dict has the prefixes ``encoder.``, ``goal_decoder.``, ``traj_decoder.``,
 ``feature_extract_.`` (torchvision ConvNeXt-T), ``feature_extract_trans.`` (upsampling head) and
-``bbox_wh.``; tensors are PyTorch's (conv ``(O, I, kh, kw)``, linear ``(out, in)``). Any subset of
-these groups converts, but a group converts whole. torchvision's own ConvNeXt-T files (keys
-``features.*``, ``classifier.*``) convert to the trunk; the classifier is dropped.
+``bbox_wh.``; tensors are PyTorch's (conv ``(O, I, kh, kw)``, linear ``(out, in)``). The
+authors' deterministic model (GoalNet-Det, SPEC §4b) has ``encoder.`` in its max-pool layout
+and ``decoder.`` instead of the two decoders, with the same scene module and bbox keys. Any
+subset of these groups converts, but a group converts whole. torchvision's own ConvNeXt-T files
+(keys ``features.*``, ``classifier.*``) convert to the trunk; the classifier is dropped.
 
 ``from_official(state_dict)`` returns ``{'model': {'params': {...}} or None, 'bbox':
-{'params': {...}} or None}`` where ``model`` holds the ``GoalNet`` submodules found (``trunk``,
-``head``, ``encoder``, ``goal_decoder``, ``traj_decoder``) and ``bbox`` the ``BBoxWH`` params.
-``to_official`` inverts it; ``load_trunk`` gives the ImageNet trunk for training. CLI::
+{'params': {...}} or None}`` where ``model`` holds the submodules found (``trunk``, ``head``,
+``encoder``, and ``goal_decoder``, ``traj_decoder`` of a ``GoalNet`` or ``decoder`` of a
+``GoalNetDet``) and ``bbox`` the ``BBoxWH`` params. ``to_official`` inverts it; ``load_trunk``
+gives the ImageNet trunk for training. CLI::
 
   python -m goalnet_jax.convert SRC DST   # SRC .npz/.safetensors/.pt/.pth -> Orbax checkpoint
 """
@@ -21,7 +25,7 @@ import dataclasses
 import functools
 import pathlib
 import sys
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterable, Iterator, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -58,15 +62,21 @@ def _conv_norm_act(official_conv: str, official_norm: str, flax: tuple[str, ...]
           Layer(official_norm, flax + ('norm',), 'norm')]
 
 
-def _encoder_layers() -> list[Layer]:
+def _encoder_layers(downsample: str) -> list[Layer]:
+  """GoalNet's encoder (``downsample='conv'``) or GoalNet-Det's (``'max'``: its pools hold no
+  weights, so stage 5 has no keys)."""
   layers = _conv_norm_act('stages.0.0', 'stages.0.1', ('stage0',))
+  # Sequential indices of stages 1-4. conv: 0 conv, 1 norm, 2 ReLU, 3 conv, 4 norm, 5 ReLU,
+  # 6 conv, 7 norm, 8 ReLU. max: 0 MaxPool, 1 conv, 2 norm, 3 ReLU, 4 conv, 5 norm, 6 ReLU.
+  blocks = {'conv': (('down', 0), ('conv0', 3), ('conv1', 6)),
+            'max': (('conv0', 1), ('conv1', 4))}[downsample]
   for i in range(1, len(models.ENCODER_CHANNELS)):
-    # Sequential indices: 0 conv, 1 norm, 2 ReLU, 3 conv, 4 norm, 5 ReLU, 6 conv, 7 norm, 8 ReLU.
-    for flax_name, conv_index in (('down', 0), ('conv0', 3), ('conv1', 6)):
+    for flax_name, conv_index in blocks:
       layers += _conv_norm_act(f'stages.{i}.{conv_index}', f'stages.{i}.{conv_index + 1}',
                                (f'stage{i}', flax_name))
-  last = len(models.ENCODER_CHANNELS)
-  layers += _conv_norm_act(f'stages.{last}.0', f'stages.{last}.1', (f'stage{last}',))
+  if downsample == 'conv':
+    last = len(models.ENCODER_CHANNELS)
+    layers += _conv_norm_act(f'stages.{last}.0', f'stages.{last}.1', (f'stage{last}',))
   return layers
 
 
@@ -131,14 +141,21 @@ class Group:
   layers: tuple[Layer, ...]
 
 
-GROUPS = (
-    Group('encoder.', 'model', 'encoder', tuple(_encoder_layers())),
-    Group('goal_decoder.', 'model', 'goal_decoder', tuple(_decoder_layers())),
-    Group('traj_decoder.', 'model', 'traj_decoder', tuple(_decoder_layers())),
+SHARED_GROUPS = (
     Group('feature_extract_.', 'model', 'trunk', tuple(_trunk_layers())),
     Group('feature_extract_trans.', 'model', 'head', tuple(_head_layers())),
     Group('bbox_wh.', 'bbox', None, tuple(_bbox_layers())),
 )
+# The groups of each model's state dict (models.GoalNet, models.GoalNetDet).
+LAYOUTS = {
+    'goalnet': (Group('encoder.', 'model', 'encoder', tuple(_encoder_layers('conv'))),
+                Group('goal_decoder.', 'model', 'goal_decoder', tuple(_decoder_layers())),
+                Group('traj_decoder.', 'model', 'traj_decoder', tuple(_decoder_layers())),
+                *SHARED_GROUPS),
+    'det': (Group('encoder.', 'model', 'encoder', tuple(_encoder_layers('max'))),
+            Group('decoder.', 'model', 'decoder', tuple(_decoder_layers())),
+            *SHARED_GROUPS),
+}
 TORCHVISION_PREFIX = 'features.'
 TORCHVISION_CLASSIFIER = 'classifier.'
 
@@ -173,17 +190,21 @@ def _to_official(array: np.ndarray, kind: str, flax_name: str) -> np.ndarray:
 
 
 @functools.cache
-def official_shapes() -> dict[str, tuple[int, ...]]:
-  """Shape of every official key, derived from the Flax modules (no weights computed)."""
+def official_shapes(layout: str = 'goalnet') -> dict[str, tuple[int, ...]]:
+  """Shape of every official key of a ``LAYOUTS`` entry, derived from the Flax modules (no
+  weights computed)."""
   obs = jnp.zeros((1, 32, 32, models.OBSERVED_STEPS))
-  goal = jnp.zeros((1, 32, 32, 1))
   image = jnp.zeros((1, 32, 32, 3))
-  model = jax.eval_shape(models.GoalNet().init, jax.random.key(0), obs, goal, image)
+  if layout == 'det':
+    model = jax.eval_shape(models.GoalNetDet().init, jax.random.key(0), obs, image)
+  else:
+    goal = jnp.zeros((1, 32, 32, 1))
+    model = jax.eval_shape(models.GoalNet().init, jax.random.key(0), obs, goal, image)
   bbox = jax.eval_shape(models.BBoxWH().init, jax.random.key(0),
                         jnp.zeros((1, models.BBOX_IN)))
   flax_shapes = {'model': model['params'], 'bbox': bbox['params']}
   shapes = {}
-  for group in GROUPS:
+  for group in LAYOUTS[layout]:
     for key, path, kind in _entries(group):
       leaf = _get(flax_shapes[group.target], path)
       shapes[key] = _to_official(np.empty(leaf.shape, np.uint8), kind, path[-1]).shape
@@ -211,9 +232,17 @@ def _from_torchvision(state_dict: Mapping[str, Any]) -> dict[str, Any]:
   """torchvision ConvNeXt-T keys (``features.*``) under the official trunk prefix."""
   if not any(k.startswith(TORCHVISION_PREFIX) for k in state_dict):
     return dict(state_dict)
-  trunk_prefix = next(g.prefix for g in GROUPS if g.module == 'trunk')
+  trunk_prefix = next(g.prefix for g in SHARED_GROUPS if g.module == 'trunk')
   return {(trunk_prefix + k if k.startswith(TORCHVISION_PREFIX) else k): v
           for k, v in state_dict.items() if not k.startswith(TORCHVISION_CLASSIFIER)}
+
+
+def official_layout(keys: Iterable[str]) -> str:
+  """The ``LAYOUTS`` entry of official keys: ``'det'`` when one of them is GoalNet-Det's alone
+  (its ``decoder.``, its max-pool encoder), else ``'goalnet'`` (the scene module and the bbox
+  module are the same in both)."""
+  det_only = official_shapes('det').keys() - official_shapes('goalnet').keys()
+  return 'det' if any(key in det_only for key in keys) else 'goalnet'
 
 
 def from_official(state_dict: Mapping[str, Any], *, dtype: Any = np.float32
@@ -221,7 +250,8 @@ def from_official(state_dict: Mapping[str, Any], *, dtype: Any = np.float32
   """Convert official (or torchvision ConvNeXt-T) weights to Flax variables.
 
   Args:
-    state_dict: key -> array (numpy or anything ``np.asarray`` takes), official layout.
+    state_dict: key -> array (numpy or anything ``np.asarray`` takes), official layout: of
+      GoalNet, or of GoalNet-Det (``official_layout``).
     dtype: dtype of the returned arrays.
 
   Returns:
@@ -232,12 +262,13 @@ def from_official(state_dict: Mapping[str, Any], *, dtype: Any = np.float32
     ConversionError: unexpected keys, missing keys of a present group, or shape mismatches.
   """
   state_dict = _from_torchvision(state_dict)
-  shapes = official_shapes()
+  layout = official_layout(state_dict)
+  shapes = official_shapes(layout)
   unexpected = [k for k in state_dict if k not in shapes]
   if unexpected:
     raise ConversionError(f'unexpected keys: {_format_keys(unexpected)}')
   result: dict[str, Tree] = {}
-  for group in GROUPS:
+  for group in LAYOUTS[layout]:
     entries = list(_entries(group))
     present = [key for key, _, _ in entries if key in state_dict]
     if not present:
@@ -257,13 +288,16 @@ def from_official(state_dict: Mapping[str, Any], *, dtype: Any = np.float32
 
 def to_official(model: Mapping[str, Any] | None = None, bbox: Mapping[str, Any] | None = None
                 ) -> dict[str, np.ndarray]:
-  """Flax variables (``GoalNet`` and/or ``BBoxWH``) -> official state dict of numpy arrays.
+  """Flax variables (``GoalNet`` or ``GoalNetDet``, and/or ``BBoxWH``) -> official state dict
+  of numpy arrays.
 
-  Every submodule present in ``model['params']`` (and ``bbox['params']``) is converted.
+  Every submodule present in ``model['params']`` (and ``bbox['params']``) is converted, in
+  GoalNet-Det's layout when they hold its ``decoder``.
   """
   params = {'model': (model or {}).get('params', {}), 'bbox': (bbox or {}).get('params', {})}
+  layout = 'det' if 'decoder' in params['model'] else 'goalnet'
   state_dict = {}
-  for group in GROUPS:
+  for group in LAYOUTS[layout]:
     tree = params[group.target]
     if group.module is not None and group.module not in tree:
       continue
@@ -367,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConversionError as error:
       raise ConversionError(f'{args.src}: {error}') from error
     if all(value is None for value in converted.values()):
-      raise ConversionError(f'{args.src}: holds no GoalNet or ConvNeXt-T weights')
+      raise ConversionError(f'{args.src}: holds no GoalNet, GoalNet-Det or ConvNeXt-T weights')
     destination = save_checkpoint(converted, args.dst)
   except ConversionError as error:
     print(f'error: {error}', file=sys.stderr)

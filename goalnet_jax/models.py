@@ -1,8 +1,10 @@
 """GoalNet in Flax linen (SPEC §1, §4), NHWC, pure ``apply``.
 
 ``GoalNet`` holds the scene feature module (``trunk`` = ConvNeXt-T, ``head`` = upsampling head),
-the trajectory ``encoder`` and the ``goal_decoder`` / ``traj_decoder``; ``BBoxWH`` is the separate
-width/height module. The Table 3 ablations are ``GoalNet`` fields.
+the trajectory ``encoder`` and the ``goal_decoder`` / ``traj_decoder``; ``GoalNetDet``, the
+authors' deterministic model (SPEC §4b), the same scene module, a max-pool ``encoder`` and one
+``decoder``; ``BBoxWH`` is the separate width/height module. The Table 3 ablations are fields
+of both (``GoalNetBase``).
 
 With ``norm='batch'`` the running statistics live in the ``batch_stats`` collection: pass
 ``mutable=['batch_stats']`` to ``apply`` when ``train=True``.
@@ -243,11 +245,12 @@ def normalize_image(image: jax.Array) -> jax.Array:
   return (jnp.asarray(image, jnp.float32) - mean) / std
 
 
-# --- GoalNet -------------------------------------------------------------------------------
+# --- GoalNet and GoalNet-Det ---------------------------------------------------------------
 
 
-class GoalNet(nn.Module):
-  """Scene features + trajectory encoder + goal and trajectory decoders (SPEC §1).
+class GoalNetBase(nn.Module):
+  """What ``GoalNet`` and ``GoalNetDet`` share: the scene module, the trajectory encoder and
+  the fields of both; each adds its decoders.
 
   Attributes:
     scene: ``'features'`` (ConvNeXt-T + upsampling head, 6 channels), ``'rgb'`` (the normalised
@@ -258,7 +261,7 @@ class GoalNet(nn.Module):
     activation: trajectory-module activation, one of ``ACTIVATIONS`` (the attention gates keep
       their ReLU).
     downsample: encoder downsampling, one of ``DOWNSAMPLES``.
-    final_bias_init: bias init of both decoders' final 1×1 convs (official 0.0).
+    final_bias_init: bias init of the decoders' final 1×1 convs (official 0.0).
     freeze_trunk: stop gradients at the trunk output (the trunk is frozen in training).
     dtype: computation dtype (parameters stay float32; outputs are at least float32).
   """
@@ -285,12 +288,14 @@ class GoalNet(nn.Module):
     if self.scene == 'features':
       self.trunk = ConvNeXtTiny(dtype=self.dtype)
       self.head = UpsamplingHead(dtype=self.dtype)
-    block = dict(norm=self.norm, activation=self.activation, dtype=self.dtype)
-    decoder = dict(attention=self.attention, aspp=self.aspp,
-                   final_bias_init=self.final_bias_init, **block)
-    self.encoder = TrajectoryEncoder(downsample=self.downsample, **block)
-    self.goal_decoder = HeatmapDecoder(**decoder)
-    self.traj_decoder = HeatmapDecoder(**decoder)
+    self.encoder = TrajectoryEncoder(downsample=self.downsample, norm=self.norm,
+                                     activation=self.activation, dtype=self.dtype)
+
+  def _heatmap_decoder(self) -> HeatmapDecoder:
+    """A decoder with this model's fields (assign it in ``setup``)."""
+    return HeatmapDecoder(attention=self.attention, aspp=self.aspp, norm=self.norm,
+                          activation=self.activation, final_bias_init=self.final_bias_init,
+                          dtype=self.dtype)
 
   @property
   def encoder_channels(self) -> int:
@@ -325,6 +330,16 @@ class GoalNet(nn.Module):
     """``(N, H, W, C_in)`` -> 6 features ``(N, H/2^i, W/2^i, c_i)``, i = 0..5."""
     return self.encoder(jnp.asarray(x, self.dtype), train=train)
 
+
+class GoalNet(GoalNetBase):
+  """Scene features + trajectory encoder + goal and trajectory decoders (SPEC §1); the fields
+  are ``GoalNetBase``'s."""
+
+  def setup(self):
+    super().setup()
+    self.goal_decoder = self._heatmap_decoder()
+    self.traj_decoder = self._heatmap_decoder()
+
   def decode_goal(self, features: Sequence[jax.Array], *, train: bool = False) -> jax.Array:
     """Encoder features -> ``(N, H, W, 45)`` goal logits."""
     return self.goal_decoder(features, train=train)
@@ -349,6 +364,33 @@ class GoalNet(nn.Module):
     features = self.encode(self.encoder_input(obs_maps, scene_image, train=train), train=train)
     return (self.decode_goal(features, train=train),
             self.decode_traj(features, goal_map, train=train))
+
+
+class GoalNetDet(GoalNetBase):
+  """GoalNet-Det, the authors' deterministic model (SPEC §4b): scene features + encoder + one
+  decoder whose 45 logit maps are the one future, step by step (their soft-argmax centres).
+
+  The encoder is GoalNet's with max-pool downsampling (``downsample='max'``, the default here):
+  2×2 max-pools instead of the stride-2 conv blocks, none learned after the last pool. The
+  decoder is GoalNet's goal decoder; there is no goal map. The other fields are
+  ``GoalNetBase``'s.
+  """
+  downsample: str = 'max'
+
+  def setup(self):
+    super().setup()
+    self.decoder = self._heatmap_decoder()
+
+  def decode(self, features: Sequence[jax.Array], *, train: bool = False) -> jax.Array:
+    """Encoder features -> ``(N, H, W, 45)`` logits, one map per future step."""
+    return self.decoder(features, train=train)
+
+  def __call__(self, obs_maps: jax.Array, scene_image: jax.Array | None = None, *,
+               train: bool = False) -> jax.Array:
+    """Observed maps ``(N, H, W, 15)`` and scene ``(N, H, W, 3)`` RGB in [0, 1] (or None with
+    ``scene='none'``) -> ``(N, H, W, 45)`` logits."""
+    features = self.encode(self.encoder_input(obs_maps, scene_image, train=train), train=train)
+    return self.decode(features, train=train)
 
 
 # --- Box width/height module ---------------------------------------------------------------

@@ -140,6 +140,15 @@ def official_reference():
 
 
 @pytest.fixture(scope='session')
+def official_det_reference():
+  """The authors' GoalNet-Det: weights, a forward pass and one training step (numpy arrays)."""
+  import numpy as np
+  path = require_shared('fixtures/official/official_det_reference.npz')
+  with np.load(path) as data:
+    return {k: data[k] for k in data.files}
+
+
+@pytest.fixture(scope='session')
 def metrics_reference():
   import numpy as np
   path = require_shared('fixtures/metrics_reference.npz')

@@ -1,4 +1,5 @@
-"""Official weight conversion, and equivalence with the authors' modules on their tensors."""
+"""Official weight conversion, and equivalence with the authors' modules on their tensors
+(GoalNet's and GoalNet-Det's)."""
 
 import jax
 import jax.numpy as jnp
@@ -78,6 +79,66 @@ def test_scene_features_take_the_normalised_image(converted, official_reference)
   obs = np.zeros(image.shape[:3] + (models.OBSERVED_STEPS,), np.float32)
   x = model.apply(converted['model'], obs, rgb, method=models.GoalNet.encoder_input)
   np.testing.assert_allclose(x[..., :models.SCENE_CHANNELS], expected, **TOLERANCE)
+
+
+DET_PREFIXES = ('encoder.', 'decoder.')
+
+
+@pytest.fixture(scope='session')
+def det_converted(official_det_reference):
+  return convert.from_official(weights_of(official_det_reference, *DET_PREFIXES))
+
+
+@pytest.fixture(scope='session')
+def det_features(det_converted, official_det_reference):
+  x = nhwc(official_det_reference['io.traj_in']).astype(np.float32)
+  return models.GoalNetDet().apply(det_converted['model'], x, method=models.GoalNetDet.encode)
+
+
+def test_det_converted_structure_and_parameter_counts(det_converted, official_det_reference):
+  assert det_converted['bbox'] is None
+  params = det_converted['model']['params']
+  assert set(params) == {'encoder', 'decoder'}
+  counts = [models.parameter_count(params[name]) for name in ('encoder', 'decoder')]
+  assert counts == official_det_reference['io.param_counts_encoder_decoder'].tolist()
+  assert counts == [228_672, 915_410]
+
+
+@pytest.mark.parametrize('level', range(6))
+def test_det_encoder_features(det_features, official_det_reference, level):
+  np.testing.assert_allclose(det_features[level],
+                             nhwc(official_det_reference[f'io.encoder_feature_{level}']),
+                             **TOLERANCE)
+
+
+def test_det_logits_and_soft_argmax(det_converted, det_features, official_det_reference):
+  logits = models.GoalNetDet().apply(det_converted['model'], det_features,
+                                     method=models.GoalNetDet.decode)
+  np.testing.assert_allclose(logits, nhwc(official_det_reference['io.traj_logits']), **TOLERANCE)
+  np.testing.assert_allclose(heatmaps.soft_argmax(logits),
+                             official_det_reference['io.traj_softargmax'], **TOLERANCE)
+
+
+def test_det_round_trip_with_the_scene_and_bbox_modules(official_reference,
+                                                        official_det_reference):
+  # The authors' det state dict: its encoder and decoder, and the scene and bbox modules,
+  # which are GoalNet's.
+  shared = weights_of(official_reference, 'feature_extract_.', 'feature_extract_trans.',
+                      'bbox_wh.')
+  state_dict = {**weights_of(official_det_reference, *DET_PREFIXES), **shared}
+  converted = convert.from_official(state_dict)
+  assert set(converted['model']['params']) == {'trunk', 'head', 'encoder', 'decoder'}
+  back = convert.to_official(converted['model'], converted['bbox'])
+  assert set(back) == set(state_dict)
+  for key, value in state_dict.items():
+    np.testing.assert_array_equal(back[key], value.astype(np.float32), err_msg=key)
+
+
+def test_det_and_goalnet_keys_do_not_mix(official_reference, official_det_reference):
+  mixed = {**weights_of(official_det_reference, *DET_PREFIXES),
+           **weights_of(official_reference, 'goal_decoder.')}
+  with pytest.raises(convert.ConversionError, match=r'unexpected keys: goal_decoder\.'):
+    convert.from_official(mixed)
 
 
 def test_bbox_module(converted, official_reference):

@@ -1,4 +1,4 @@
-"""GoalNet and BBoxWH: parameter counts, the Table 3 ablations, helpers, batching.
+"""GoalNet, GoalNet-Det and BBoxWH: parameter counts, the Table 3 ablations, helpers, batching.
 
 Compiling random initialisers is by far the slowest part of these modules on a CPU, so most
 tests build the variables with ``jax.eval_shape`` (which traces the whole init) and fill them
@@ -54,6 +54,22 @@ def test_feature_module_and_bbox_parameter_counts(goalnet_shapes):
 
 def test_submodule_names(goalnet_shapes):
   assert set(goalnet_shapes) == {'trunk', 'head', 'encoder', 'goal_decoder', 'traj_decoder'}
+
+
+def test_det_parameter_counts_and_submodule_names(goalnet_shapes):
+  obs, _, scene = inputs()
+  shapes = jax.eval_shape(models.GoalNetDet().init, jax.random.key(0), obs, scene)['params']
+  assert set(shapes) == {'trunk', 'head', 'encoder', 'decoder'}
+  assert models.parameter_count(shapes['encoder']) == 228_672
+  assert models.parameter_count(shapes['decoder']) == 915_410
+  # The scene module is GoalNet's, the decoder its goal decoder and the encoder its encoder with
+  # max-pool downsampling.
+  max_pool_encoder = jax.eval_shape(models.GoalNet(downsample='max').init, jax.random.key(0),
+                                    obs, obs[..., :1], scene)['params']['encoder']
+  same = (('trunk', goalnet_shapes['trunk']), ('head', goalnet_shapes['head']),
+          ('decoder', goalnet_shapes['goal_decoder']), ('encoder', max_pool_encoder))
+  for name, expected in same:
+    assert jax.tree.map(np.shape, shapes[name]) == jax.tree.map(np.shape, expected), name
 
 
 def init_and_apply(model, with_scene):
@@ -162,6 +178,19 @@ def test_trajectory_methods_compose_to_call():
   np.testing.assert_allclose(
       model.apply(variables, features, goal, method=models.GoalNet.decode_traj),
       traj_logits, rtol=1e-6, atol=1e-6)
+
+
+def test_det_methods_compose_to_call():
+  model = models.GoalNetDet(scene='rgb', aspp=False)
+  obs, _, scene = inputs()
+  variables = random_variables(model, obs, scene)
+  logits = model.apply(variables, obs, scene)
+  assert logits.shape == (N, H, W, models.FUTURE_STEPS)
+  x = model.apply(variables, obs, scene, method=models.GoalNetDet.encoder_input)
+  features = model.apply(variables, x, method=models.GoalNetDet.encode)
+  assert [f.shape[1:3] for f in features] == [(H >> i, W >> i) for i in range(6)]
+  np.testing.assert_allclose(model.apply(variables, features, method=models.GoalNetDet.decode),
+                             logits, rtol=1e-6, atol=1e-6)
 
 
 def test_samples_are_independent_in_a_batch():
