@@ -22,7 +22,12 @@ Keys:
     they are cells of the scale-0.25 canvas, scaled by data.scale / 0.25 (same size in original
     pixels at every scale). heatmap.target_mode: 'official' (centre rounded to a cell) or
     'subpixel' (centred on the exact point).
-  model.*: the fields of ``goalnet_jax.models.GoalNet``; model.dtype is 'float32' or 'bfloat16'.
+  model.kind: 'goalnet' (``goalnet_jax.models.GoalNet``) or 'det' (``models.GoalNetDet``, the
+    authors' deterministic GoalNet-Det of SPEC §4b: one decoder, one future, its own loss; its
+    encoder is the max-pool one, model.downsample 'max'). A GoalNet-Det run validates its one
+    future and scores no best of K (train.score_every 0).
+  model.*: the fields of the model (``models.GoalNetBase``); model.dtype is 'float32' or
+    'bfloat16'.
   init.trunk_weights: ConvNeXt-T weights for scene='features' (converted torchvision file).
   init.checkpoint: a trained run (workdir, its best/ or checkpoints/, or a step folder) whose
     model variables start a new run instead of the seeded initialisation, e.g. at another
@@ -30,7 +35,8 @@ Keys:
   train.batch_size: global windows per step; train.grad_accum_steps: steps per update.
   train.learning_rate / warmup_steps / grad_clip_norm (0: off) / loss_scale (x1000 in SPEC §5).
   train.goal_mean_loss_weight: 0 (the authors' loss) or the weight of a term added to it: the
-    squared distance in heatmap pixels from each goal-decoder step's soft-argmax to its centre.
+    squared distance in heatmap pixels from each goal-decoder step's soft-argmax (GoalNet-Det:
+    each of its steps') to its centre.
   train.lr_schedule: after the warm-up, 'step' (train.lr_decay_steps / lr_decay_factor:
     multiply the learning rate by the factor at each of these optimizer updates; none by
     default) or 'cosine' (a half cosine from the learning rate down to train.cosine_end_factor
@@ -99,6 +105,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.heatmap.target_mode = 'official'
 
   config.model = ml_collections.ConfigDict()
+  config.model.kind = 'goalnet'
   config.model.scene = 'features'
   config.model.attention = True
   config.model.aspp = True

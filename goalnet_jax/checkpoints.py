@@ -45,15 +45,27 @@ BBOX_DIR = 'bbox'
 # PIE setting (configs/base.py), which every dataset of this project used when that field came.
 LEGACY_TTST_THRESHOLD = 1e-4
 DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16, 'float16': jnp.float16}
+# config.model.kind: GoalNet, or the authors' deterministic GoalNet-Det (SPEC §4b).
+MODEL_KINDS = ('goalnet', 'det')
 
 
 class CheckpointError(Exception):
   """A workdir or checkpoint that cannot be loaded; the message names the path."""
 
 
+def model_kind(config: ml_collections.ConfigDict) -> str:
+  """``config.model.kind``, one of ``MODEL_KINDS``; 'goalnet' in a config saved before the key
+  existed."""
+  kind = config.model.get('kind', 'goalnet')
+  if kind not in MODEL_KINDS:
+    raise ValueError(f'config.model.kind: unknown kind {kind!r}, expected one of {MODEL_KINDS}')
+  return kind
+
+
 def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
-  """``GoalNet`` field values from ``config.model`` (dtype given by name in the config)."""
+  """The model's field values from ``config.model``: all but ``kind``, dtype given by name."""
   kwargs = dict(config.model)
+  kwargs.pop('kind', None)
   name = kwargs.get('dtype', 'float32')
   if name not in DTYPES:
     raise ValueError(f'config.model.dtype: unknown dtype {name!r}, expected one of {list(DTYPES)}')
@@ -62,9 +74,10 @@ def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
 
 
 def model_from_config(config: ml_collections.ConfigDict):
-  """The ``GoalNet`` module described by ``config.model``."""
+  """The module described by ``config.model``: ``GoalNet``, or ``GoalNetDet`` (kind 'det')."""
   from goalnet_jax import models
-  return models.GoalNet(**model_kwargs(config))
+  model_class = {'goalnet': models.GoalNet, 'det': models.GoalNetDet}[model_kind(config)]
+  return model_class(**model_kwargs(config))
 
 
 def canvas_size(config: ml_collections.ConfigDict) -> tuple[int, int]:

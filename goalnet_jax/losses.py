@@ -1,4 +1,4 @@
-"""Training losses (SPEC §5), pure functions of arrays.
+"""Training losses (SPEC §5, §4b), pure functions of arrays.
 
 Every loss returns one value per sample so that padded evaluation batches can be masked, plus
 a scalar reduction for training.
@@ -66,6 +66,21 @@ def goalnet_loss_per_sample(goal_logits: jax.Array, traj_logits: jax.Array,
   """
   return (heatmap_bce_per_sample(goal_logits, targets)
           + heatmap_bce_per_sample(traj_logits, targets)) * loss_scale
+
+
+def det_loss_per_sample(logits: jax.Array, targets: jax.Array, *,
+                        loss_scale: float = 1000.0) -> jax.Array:
+  """GoalNet-Det's loss (SPEC §4b): BCE(its 45 logit maps) * loss_scale of each sample.
+
+  Args:
+    logits: (N, H, W, 45) logits of the one decoder.
+    targets: (N, H, W, 45) Gaussian maps of the 45 future centres.
+    loss_scale: the authors multiply by 1000, as for GoalNet.
+
+  Returns:
+    (N,) per-sample loss.
+  """
+  return heatmap_bce_per_sample(logits, targets) * loss_scale
 
 
 def soft_argmax_mse_per_sample(logits: jax.Array, points: jax.Array) -> jax.Array:

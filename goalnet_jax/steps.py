@@ -6,6 +6,10 @@ goal's distance map, 45 Gaussian targets), loss = (BCE(goal) + BCE(trajectory)) 
 ``train.loss_scale``, the update of ``train_state.make_optimizer`` times the plateau scale, and
 the moving average of the weights with ``train.ema_decay``. The validation step sums the loss,
 C_MSE and CF_MSE of the deterministic prediction and of the constant-velocity baseline.
+
+A ``models.GoalNetDet`` (``model.kind`` 'det', SPEC §4b) trains in the same steps with its own
+loss, BCE(its 45 logit maps) * ``train.loss_scale`` (no goal map, no teacher forcing); its
+deterministic prediction is its one future, the soft-argmax of each map.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from goalnet_jax import geometry
 from goalnet_jax import heatmaps
 from goalnet_jax import losses
 from goalnet_jax import metrics as metrics_lib
+from goalnet_jax import models
 from goalnet_jax import parallel
 from goalnet_jax.train_state import (FROZEN_MODULES, NUM_OBSERVED, TrainState, make_ema,
                                      make_optimizer, trainable)
@@ -96,23 +101,30 @@ def train_loss(params: Any, state: TrainState, batch: dict[str, jax.Array], drop
 
   Heatmaps are rendered from ``batch['centers']`` (``render_batch``), the trajectory decoder is
   teacher-forced with the ground-truth goal, and the loss is (BCE(goal) + BCE(trajectory)) *
-  ``train.loss_scale``, averaged over the valid samples of ``batch['mask']``. A non-zero
-  ``train.goal_mean_loss_weight`` adds that weight times the squared distance (heatmap pixels)
-  from each goal-decoder step's soft-argmax to its future centre, mean over the 45 steps: the
+  ``train.loss_scale``, averaged over the valid samples of ``batch['mask']``; a GoalNet-Det's is
+  BCE(its logits) * ``train.loss_scale`` (SPEC §4b). A non-zero ``train.goal_mean_loss_weight``
+  adds that weight times the squared distance (heatmap pixels) from each goal-decoder step's
+  (GoalNet-Det: each step's) soft-argmax to its future centre, mean over the 45 steps: the
   soft-argmax is the mean of the map's softmax, which the one deterministic future reads, and
   the squared error is what C_MSE scores (off by default: the authors' loss).
   """
   obs_maps, goal_map, targets = render_batch(batch['centers'], config)
   scene = scene_input(batch, config.model.scene != 'none')
   variables = {'params': _frozen(params), **state.model_state}
-  (goal_logits, traj_logits), new_model_state = model.apply(
-      variables, obs_maps, goal_map, scene, train=True, rngs={'dropout': dropout_rng},
-      mutable=list(state.model_state))
-  per_sample = losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
-                                              loss_scale=config.train.loss_scale)
+  apply = functools.partial(model.apply, variables, train=True, rngs={'dropout': dropout_rng},
+                            mutable=list(state.model_state))
+  # step_logits: one map per future step, whose soft-argmax centres the goal-mean term scores.
+  if isinstance(model, models.GoalNetDet):
+    step_logits, new_model_state = apply(obs_maps, scene)
+    per_sample = losses.det_loss_per_sample(step_logits, targets,
+                                            loss_scale=config.train.loss_scale)
+  else:
+    (step_logits, traj_logits), new_model_state = apply(obs_maps, goal_map, scene)
+    per_sample = losses.goalnet_loss_per_sample(step_logits, traj_logits, targets,
+                                                loss_scale=config.train.loss_scale)
   if config.train.goal_mean_loss_weight:
     per_sample += config.train.goal_mean_loss_weight * losses.soft_argmax_mse_per_sample(
-        goal_logits, batch['centers'][:, NUM_OBSERVED:])
+        step_logits, batch['centers'][:, NUM_OBSERVED:])
   return losses.masked_mean(per_sample, batch['mask']), new_model_state
 
 
@@ -164,6 +176,9 @@ def eval_step(variables: dict[str, Any], batch: dict[str, jax.Array], *, model,
               config: ml_collections.ConfigDict) -> dict[str, jax.Array]:
   """Sums over the valid samples of a batch: loss, C_MSE, CF_MSE and the sample count.
 
+  The metrics are those of the deterministic prediction (``_deterministic_decode``), or a
+  GoalNet-Det's one future.
+
   Args:
     variables: the model's (``model_variables``): the trained weights or their average.
     batch: ``centers`` (B, 60, 2), ``boxes`` (B, 60, 4) original pixels, ``mask`` (B,)
@@ -173,11 +188,17 @@ def eval_step(variables: dict[str, Any], batch: dict[str, jax.Array], *, model,
   side = geometry.template_side(config.data.scale)
   obs_maps, goal_map, targets = render_batch(batch['centers'], config)
   scene = scene_input(batch, config.model.scene != 'none')
-  goal_logits, traj_logits, pred = model.apply(
-      variables, obs_maps, goal_map, scene,
-      method=functools.partial(_deterministic_decode, height=height, width=width, side=side))
-  per_sample = {'loss': losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
-                                                       loss_scale=config.train.loss_scale)}
+  if isinstance(model, models.GoalNetDet):
+    logits = model.apply(variables, obs_maps, scene)
+    loss = losses.det_loss_per_sample(logits, targets, loss_scale=config.train.loss_scale)
+    pred = heatmaps.soft_argmax(logits)
+  else:
+    goal_logits, traj_logits, pred = model.apply(
+        variables, obs_maps, goal_map, scene,
+        method=functools.partial(_deterministic_decode, height=height, width=width, side=side))
+    loss = losses.goalnet_loss_per_sample(goal_logits, traj_logits, targets,
+                                          loss_scale=config.train.loss_scale)
+  per_sample = {'loss': loss}
   gt_centers = metrics_lib.box_centers(batch['boxes'][:, NUM_OBSERVED:])
   per_sample.update(metrics_lib.center_metrics_per_sample((pred / config.data.scale)[:, None],
                                                           gt_centers))

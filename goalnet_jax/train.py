@@ -1,4 +1,6 @@
 """Training and validation of GoalNet (SPEC §5), data parallel over all devices and processes.
+``model.kind`` 'det' trains the authors' deterministic GoalNet-Det (SPEC §4b) in the same loop:
+its loss in ``steps``, its one future validated, no best-of-K score.
 
 ``python -m goalnet_jax.train`` with no arguments builds the synthetic dataset if needed,
 trains the demo configuration (``configs/demo.py``) and its bbox module (``config.stage``),
@@ -148,10 +150,19 @@ class Run:
 
 
 def check_best_metric(config: ml_collections.ConfigDict, best_dir: pathlib.Path) -> None:
-  """``train.best_metric`` is one the run computes, and the one that ranked ``best_dir``."""
+  """``train.best_metric`` is one the run computes, and the one that ranked ``best_dir``; a
+  GoalNet-Det run scores no best of K."""
   best_metric = config.train.best_metric
   if best_metric not in BEST_METRICS:
     raise TrainingError(f'train.best_metric: {best_metric!r} is not one of {BEST_METRICS}')
+  if checkpoints.model_kind(config) == 'det' and (config.train.score_every > 0
+                                                  or best_metric.endswith('score_cmse')):
+    # Its one future is what validation scores; the best of K with TTST needs sampled goals.
+    raise TrainingError(
+        "model.kind 'det': GoalNet-Det predicts one future, whose C_MSE every validation "
+        "computes ('cmse'); it samples no goals for a best of K: set train.score_every=0 "
+        f"(got {config.train.score_every}) and train.best_metric to 'cmse' or 'ema_cmse' "
+        f'(got {best_metric!r})')
   if best_metric.endswith('score_cmse') and config.train.score_every <= 0:
     raise TrainingError(f'train.best_metric {best_metric!r} needs train.score_every > 0')
   if best_metric.startswith(EMA_PREFIX) and train_state.make_ema(config) is None:
@@ -396,8 +407,9 @@ def main(argv: list[str]) -> int:
                  checkpoints.METRICS_FILE, checkpoints.CONFIG_FILE):
       if (workdir / name).exists():
         print(f'  {name}: {(workdir / name).absolute()}')
-    print('test-split scores (Table 2 metrics, best of 20 with TTST): python -m '
-          f'goalnet_jax.evaluate --checkpoint {workdir}')
+    if checkpoints.model_kind(config) == 'goalnet':  # evaluate predicts GoalNet's futures
+      print('test-split scores (Table 2 metrics, best of 20 with TTST): python -m '
+            f'goalnet_jax.evaluate --checkpoint {workdir}')
   return 0
 
 

@@ -23,6 +23,7 @@ import optax
 
 from goalnet_jax import checkpoints
 from goalnet_jax import convert
+from goalnet_jax import models
 from goalnet_jax import parallel
 from goalnet_jax.training_common import TrainingError
 
@@ -242,9 +243,12 @@ def init_fn(model, height: int, width: int, with_scene: bool
   def init(rng):
     init_rng, state_rng = jax.random.split(rng)
     obs = jnp.zeros((1, height, width, NUM_OBSERVED), jnp.float32)
-    goal = jnp.zeros((1, height, width, 1), jnp.float32)
     scene = jnp.zeros((1, height, width, 3), jnp.float32) if with_scene else None
-    variables = model.init(init_rng, obs, goal, scene)
+    if isinstance(model, models.GoalNetDet):  # no goal map
+      variables = model.init(init_rng, obs, scene)
+    else:
+      goal = jnp.zeros((1, height, width, 1), jnp.float32)
+      variables = model.init(init_rng, obs, goal, scene)
     params = variables['params']
     model_state = {k: v for k, v in variables.items() if k != 'params'}
     return params, model_state, state_rng

@@ -8,11 +8,12 @@ import shutil
 import stat
 
 import jax
+import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from goalnet_jax import checkpoints
+from goalnet_jax import checkpoints, models
 from helpers import make_workdir
 
 
@@ -115,3 +116,16 @@ def test_config_json_says_what_the_workdir_holds(tmp_path):
   (tmp_path / 'goalnet' / checkpoints.BBOX_DIR / '1').mkdir(parents=True)
   checkpoints.save_config(config, tmp_path / 'goalnet')
   assert checkpoints.load_config(tmp_path / 'goalnet').stage == 'all'
+
+
+def test_model_kind_builds_goalnet_or_goalnet_det():
+  fields = {'scene': 'none', 'downsample': 'max'}
+  # A config.json written before model.kind existed holds a GoalNet.
+  for kind, expected in ((None, models.GoalNet), ('goalnet', models.GoalNet),
+                         ('det', models.GoalNetDet)):
+    model = {**fields, **({'kind': kind} if kind else {})}
+    config = ml_collections.ConfigDict({'model': model})
+    built = checkpoints.model_from_config(config)
+    assert type(built) is expected and built.downsample == 'max' and built.scene == 'none'
+  with pytest.raises(ValueError, match=r"config.model.kind: unknown kind 'sgnet'"):
+    checkpoints.model_from_config(ml_collections.ConfigDict({'model': {'kind': 'sgnet'}}))

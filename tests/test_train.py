@@ -1,4 +1,5 @@
-"""Training: loss goes down, exact resume, non-finite stop, config errors, plateau, frozen trunk.
+"""Training: loss goes down, exact resume, non-finite stop, config errors, plateau, frozen trunk;
+GoalNet-Det (``model.kind`` 'det') in the same loop.
 
 All GoalNet tests share one small configuration (canvas 32x32, batch 4) so that the train and
 eval steps compile once per session (``steps.make_train_step`` caches on the entries of the
@@ -18,9 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import demo
+from configs import demo, jaad, jaad_cpu, jaad_det, jaad_det_cpu, pie, pie_det
 from goalnet_jax import checkpoints
 from goalnet_jax import heatmaps
+from goalnet_jax import models
 from goalnet_jax import parallel
 from goalnet_jax import steps
 from goalnet_jax import train
@@ -65,6 +67,14 @@ def small_config(data_dir):
   return config
 
 
+def det_config(data_dir):
+  """``small_config`` with GoalNet-Det, whose encoder downsamples by max-pools (SPEC §4b)."""
+  config = small_config(data_dir)
+  config.model.kind = 'det'
+  config.model.downsample = 'max'
+  return config
+
+
 def _params(workdir, step=None):
   """Params of the latest periodic checkpoint, or of ``step``."""
   folder = workdir / checkpoints.PERIODIC_DIR
@@ -86,8 +96,9 @@ def two_epochs(data_dir, tmp_path_factory):
   return workdir, train.train_and_evaluate(two_epoch_config(data_dir), workdir)
 
 
-def test_a_few_steps_lower_the_loss(data_dir):
-  config = small_config(data_dir)
+@pytest.mark.parametrize('make_config', [small_config, det_config], ids=['goalnet', 'det'])
+def test_a_few_steps_lower_the_loss(data_dir, make_config):
+  config = make_config(data_dir)
   mesh = parallel.make_mesh()
   model = checkpoints.model_from_config(config)
   state = train_state.create_train_state(config, model, mesh)
@@ -358,6 +369,73 @@ def test_moving_average_is_validated_kept_and_resumed_exactly(data_dir, tmp_path
   config.train.best_metric = 'cmse'
   with pytest.raises(train.TrainingError, match='ema_decay switched on or off'):
     train.train_and_evaluate(config, tmp_path / 'resumed')
+
+
+def test_det_validates_its_one_future_averages_and_resumes_exactly(data_dir, tmp_path,
+                                                                   monkeypatch):
+  config = det_config(data_dir)
+  config.train.ema_decay = 0.5
+  config.train.eval_every = 5
+  config.train.checkpoint_every = 10
+  config.train.num_train_steps = 20  # past the end of the first epoch (17), a plateau step
+  full = train.train_and_evaluate(config, tmp_path / 'full')
+  with monkeypatch.context() as m:
+    _interrupt_after(m, 12)
+    with pytest.raises(_Interrupted):
+      train.train_and_evaluate(config, tmp_path / 'resumed')
+  assert train.train_and_evaluate(config, tmp_path / 'resumed') == full
+  jax.tree.map(np.testing.assert_array_equal, _params(tmp_path / 'full'),
+               _params(tmp_path / 'resumed'))
+  lines = [json.loads(l) for l in (tmp_path / 'full' / 'metrics.jsonl').read_text(
+      ).splitlines()]
+  validations = [l for l in lines if 'cmse' in l]
+  assert [l['step'] for l in validations] == [5, 10, 15, 17, 20]
+  for line in validations:
+    assert all(np.isfinite(line[k]) and line[k] > 0
+               for k in ('val_loss', 'cmse', 'cfmse', 'ema_val_loss', 'ema_cmse'))
+    assert not any('score' in k for k in line)
+  # The plateau schedule took the epoch's validation loss (the det loss).
+  epoch_end = next(l for l in validations if l['step'] == 17)
+  mesh = parallel.make_mesh()
+  model = checkpoints.model_from_config(config)
+  with checkpoints.manager(tmp_path / 'full' / checkpoints.PERIODIC_DIR, max_to_keep=None) as m:
+    state, _ = checkpoints.restore(m, 20, 'state',
+                                   train_state.create_train_state(config, model, mesh))
+  np.testing.assert_allclose(float(state.plateau_state.best_value), epoch_end['val_loss'],
+                             rtol=1e-6)
+  # best/ holds a GoalNet-Det ranked by its one future's C_MSE, as inference loads it.
+  loaded_config, variables, _ = checkpoints.load_for_inference(tmp_path / 'full')
+  assert isinstance(checkpoints.model_from_config(loaded_config), models.GoalNetDet)
+  assert set(variables['params']) == {'encoder', 'decoder'}
+  assert checkpoints.latest_meta(tmp_path / 'full' / checkpoints.BEST_DIR)[0] == min(
+      validations, key=lambda l: l['cmse'])['step']
+
+
+@pytest.mark.parametrize('score_every, best_metric', [(5, 'cmse'), (0, 'score_cmse'),
+                                                      (5, 'ema_score_cmse')])
+def test_det_scores_no_best_of_k(data_dir, tmp_path, score_every, best_metric):
+  config = det_config(data_dir)
+  config.train.score_every = score_every
+  config.train.best_metric = best_metric
+  config.train.ema_decay = 0.5
+  with pytest.raises(train.TrainingError,
+                     match="model.kind 'det': GoalNet-Det predicts one future.*score_every=0"):
+    train.train_and_evaluate(config, tmp_path / 'run')
+
+
+def test_det_configs_are_their_goalnet_recipes_with_the_det_model():
+  def flat(config):
+    return {f'{section}.{key}': value for section, entries in config.to_dict().items()
+            if isinstance(entries, dict) for key, value in entries.items()}
+
+  det_model = {'model.kind': ('goalnet', 'det'), 'model.downsample': ('conv', 'max')}
+  no_score = {'train.score_every': (1000, 0), 'train.best_metric': ('score_cmse', 'cmse')}
+  for goalnet, det, changed in ((jaad, jaad_det, det_model), (pie, pie_det, det_model),
+                                (jaad_cpu, jaad_det_cpu, det_model | no_score)):
+    before, after = flat(goalnet.get_config()), flat(det.get_config())
+    assert {k: (before[k], after[k]) for k in before if before[k] != after[k]} == changed
+    model = checkpoints.model_from_config(det.get_config())
+    assert isinstance(model, models.GoalNetDet) and model.downsample == 'max'
 
 
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):

@@ -1,9 +1,11 @@
-"""Data parallelism: a 2-device step equals the 1-device step; 2 processes agree.
+"""Data parallelism: a 2-device step equals the 1-device step (GoalNet's and GoalNet-Det's);
+2 processes agree.
 
 XLA_FLAGS and jax.distributed must be set up before JAX starts, so each check runs in fresh
 Python processes. They train a small convolutional stand-in with GoalNet's call signature
 (what is checked is the sharding of batch and state, not the network; compiling the full
-GoalNet train step several times over would take minutes on 2 cores).
+GoalNet train step several times over would take minutes on 2 cores); a GoalNet-Det stand-in
+takes its branch of the steps.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ COMMON = textwrap.dedent('''
     import jax.numpy as jnp
     import numpy as np
     from configs import demo
-    from goalnet_jax import parallel, steps, train_state
+    from goalnet_jax import models, parallel, steps, train_state
 
     class SmallNet(nn.Module):
       """GoalNet's signature: (obs maps, goal map, scene) -> goal and trajectory logits."""
@@ -37,6 +39,16 @@ COMMON = textwrap.dedent('''
       def __call__(self, obs_maps, goal_map, scene_image=None, *, train=False):
         x = nn.relu(nn.Conv(8, (3, 3), name='encoder')(jnp.concatenate([obs_maps, goal_map], -1)))
         return nn.Conv(45, (1, 1), name='goal_decoder')(x), nn.Conv(45, (1, 1), name='traj_decoder')(x)
+
+    class SmallDet(models.GoalNetDet):
+      """GoalNet-Det's (its steps' branch): (obs maps, scene) -> 45 logits."""
+
+      def setup(self):
+        self.encoder = nn.Conv(8, (3, 3))
+        self.decoder = nn.Conv(45, (1, 1))
+
+      def __call__(self, obs_maps, scene_image=None, *, train=False):
+        return self.decoder(nn.relu(self.encoder(obs_maps)))
 
     def config():
       c = demo.get_config()
@@ -51,8 +63,8 @@ COMMON = textwrap.dedent('''
         centers = rng.uniform(0, 31, (batch_size, 60, 2)).astype(np.float32)
         yield {'centers': centers, 'mask': np.ones(batch_size, bool)}
 
-    def train_params(mesh, rows=slice(None)):
-      cfg, model = config(), SmallNet()
+    def train_params(mesh, rows=slice(None), model=SmallNet()):
+      cfg = config()
       state = train_state.create_train_state(cfg, model, mesh)
       step = steps.make_train_step(model, cfg, mesh)
       for batch in global_batches():
@@ -66,11 +78,12 @@ COMMON = textwrap.dedent('''
 MULTI_DEVICE = COMMON + textwrap.dedent('''
     devices = jax.devices()
     assert len(devices) == 2, devices
-    one = train_params(parallel.make_mesh(devices[:1]))
-    two = train_params(parallel.make_mesh(devices))
-    for key in one:
-      np.testing.assert_allclose(two[key], one[key], rtol=1e-5, atol=1e-6, err_msg=key)
-    assert any(np.abs(one[k]).sum() for k in one)
+    for model in (SmallNet(), SmallDet()):
+      one = train_params(parallel.make_mesh(devices[:1]), model=model)
+      two = train_params(parallel.make_mesh(devices), model=model)
+      for key in one:
+        np.testing.assert_allclose(two[key], one[key], rtol=1e-5, atol=1e-6, err_msg=key)
+      assert any(np.abs(one[k]).sum() for k in one)
     print('multi-device OK')
 ''')
 
