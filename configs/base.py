@@ -2,6 +2,9 @@
 
 Every experiment config starts from ``get_config()`` here, changes what differs and locks the
 result, so that a misspelt ``--config.key=value`` override is an error naming the key.
+``RULES`` below says what each key may hold and ``COMBINATIONS`` which values do not work
+together; ``goalnet_jax.config_checks`` applies them wherever a config is loaded, and a failure
+is one line naming the key, the value and what is allowed (exit code 2 from the commands).
 
 Keys:
   seed: PRNG seed of parameter init, data order and augmentation.
@@ -69,7 +72,16 @@ from __future__ import annotations
 
 import ml_collections
 
-from goalnet_jax import geometry
+from data_prep import builders, synthetic
+from goalnet_jax import checkpoints, geometry, heatmaps, layers, models
+from goalnet_jax import config_checks as rule
+
+STAGES = ('all', 'goalnet', 'bbox')
+LR_SCHEDULES = ('step', 'cosine')
+# What may rank workdir/best/ (train.best_metric): deterministic validation or the score, of
+# the trained weights or of their moving average (the 'ema_' prefix).
+BEST_METRICS = ('cmse', 'score_cmse', 'ema_cmse', 'ema_score_cmse')
+BBOX_SELECT_BY = ('wh_mse', 'val_loss')
 
 
 def get_config() -> ml_collections.ConfigDict:
@@ -157,3 +169,94 @@ def get_config() -> ml_collections.ConfigDict:
   config.bbox.eval_every = 1
   config.bbox.select_by = 'wh_mse'
   return config
+
+
+# What each key may hold, checked once where a config is loaded (goalnet_jax/config_checks.py):
+# a new key needs its line here. rule.STEPS and ranges from 0 say where 0 is legal, and why.
+RULES = {
+    'seed': rule.STEPS,
+    'stage': rule.OneOf(STAGES),
+    'data.name': rule.OneOf(tuple(builders.BUILDERS)),
+    'data.data_dir': rule.TEXT,
+    'data.scale': rule.POSITIVE,
+    'data.image_size': rule.ListOf(rule.COUNT, length=2),
+    'data.hflip': rule.FLAG,
+    'data.rotate90': rule.FLAG,
+    'data.num_workers': rule.STEPS,  # 0: batches made in this process
+    'data.build_if_missing': rule.FLAG,
+    'data.train_split': rule.OneOf(synthetic.SPLITS),  # every builder's splits
+    'data.eval_split': rule.OneOf(synthetic.SPLITS),
+    'data.max_eval_examples': rule.integer(1, also={-1: 'all'}),
+    'data.ttst_threshold': rule.FRACTION,  # 0: every pixel may be drawn
+    'heatmap.sigma': rule.POSITIVE,
+    'heatmap.window': rule.integer(1, odd=True),  # the window is centred on a cell
+    'heatmap.physical': rule.FLAG,
+    'heatmap.target_mode': rule.OneOf(heatmaps.MODES),
+    'model.scene': rule.OneOf(models.SCENES),
+    'model.attention': rule.FLAG,
+    'model.aspp': rule.FLAG,
+    'model.norm': rule.OneOf(layers.NORMS),
+    'model.activation': rule.OneOf(layers.ACTIVATIONS),
+    'model.downsample': rule.OneOf(layers.DOWNSAMPLES),
+    'model.final_bias_init': rule.real(),  # a logit: any sign
+    'model.dtype': rule.OneOf(tuple(checkpoints.DTYPES)),
+    'init.trunk_weights': rule.TEXT,  # '': none
+    'init.checkpoint': rule.TEXT,  # '': the seeded initialisation
+    'train.batch_size': rule.COUNT,
+    'train.grad_accum_steps': rule.COUNT,
+    'train.learning_rate': rule.POSITIVE,
+    'train.warmup_steps': rule.STEPS,  # 0: no warm-up
+    'train.lr_schedule': rule.OneOf(LR_SCHEDULES),
+    'train.lr_decay_steps': rule.ListOf(rule.STEPS),
+    'train.lr_decay_factor': rule.POSITIVE,
+    'train.cosine_decay_steps': rule.STEPS,  # 0 only with lr_schedule 'step', which ignores it
+    'train.cosine_end_factor': rule.real(0, 1),  # 1: the rate held flat
+    'train.grad_clip_norm': rule.real(0),  # 0: off
+    'train.loss_scale': rule.POSITIVE,
+    'train.goal_mean_loss_weight': rule.real(0),  # 0: the authors' loss
+    'train.plateau_factor': rule.real(0, 1, '()'),  # optax's reduce_on_plateau
+    'train.plateau_patience': rule.STEPS,  # 0: reduce after one epoch without improvement
+    'train.plateau_min_lr': rule.real(0),
+    'train.plateau_rtol': rule.real(0, 1, '(]'),  # with atol 0, optax needs rtol > 0
+    'train.num_epochs': rule.STEPS,  # 0: nothing to train (a resumed run that is done)
+    'train.num_train_steps': rule.integer(0, also={-1: 'the epochs decide'}),
+    'train.log_every': rule.COUNT,
+    'train.checkpoint_every': rule.COUNT,
+    'train.eval_every': rule.STEPS,  # 0: at epoch ends only
+    'train.score_every': rule.STEPS,  # 0: never
+    'train.score_windows': rule.COUNT,
+    'train.score_seed': rule.STEPS,
+    'train.score_samples': rule.COUNT,
+    'train.score_decode_chunk': rule.COUNT,  # any: gcd with score_samples goals per call
+    'train.ema_decay': rule.FRACTION,  # 0: off
+    'train.best_metric': rule.OneOf(BEST_METRICS),
+    'train.max_to_keep': rule.integer(1, also={None: 'keep all'}),
+    'train.eval_batch_size': rule.COUNT,
+    'train.async_checkpointing': rule.FLAG,
+    'bbox.learning_rate': rule.POSITIVE,
+    'bbox.batch_size': rule.COUNT,
+    'bbox.num_epochs': rule.STEPS,  # 0: no bbox module
+    'bbox.smooth_l1_beta': rule.POSITIVE,
+    'bbox.dropout_p0': rule.FRACTION,  # 0: no dropout
+    'bbox.dropout_epochs': rule.STEPS,  # 0: no dropout
+    'bbox.shuffle': rule.FLAG,
+    'bbox.drop_remainder': rule.FLAG,
+    'bbox.eval_every': rule.COUNT,
+    'bbox.select_by': rule.OneOf(BBOX_SELECT_BY),
+}
+
+# Values that work alone but not together.
+COMBINATIONS = (
+    rule.Combination('data.scale', ('data.image_size',),
+                     lambda scale, size: min(geometry.scaled_size(*size, scale)) >= 1,
+                     'must leave at least one pixel of the frame'),
+    rule.Combination('train.cosine_decay_steps', ('train.lr_schedule', 'train.warmup_steps'),
+                     lambda steps, schedule, warmup: schedule != 'cosine' or steps > warmup,
+                     'must exceed train.warmup_steps with the cosine schedule'),
+    rule.Combination('train.best_metric', ('train.score_every',),
+                     lambda metric, every: 'score' not in metric or every > 0,
+                     'ranks by the score, which needs train.score_every > 0'),
+    rule.Combination('train.best_metric', ('train.ema_decay',),
+                     lambda metric, decay: not metric.startswith('ema_') or decay > 0,
+                     'ranks the moving average, which needs train.ema_decay > 0'),
+)
