@@ -28,8 +28,8 @@ import optax
 
 from benchmarks import timing
 from configs import base
-from goalnet_jax import checkpoints, geometry, heatmaps, losses, metrics, models, parallel, predict
-from goalnet_jax import sampling, steps, train_state, trunk_cache
+from goalnet_jax import checkpoints, config_checks, geometry, heatmaps, losses, metrics, models
+from goalnet_jax import parallel, predict, sampling, steps, train_state, trunk_cache
 
 # Canvases 288x480, 96x128, 32x64 (the demo's), 64x96.
 SCALES = {'paper': 0.25, 'reduced': 1 / 16, 'demo': 1 / 34, 'tiny': 0.05}
@@ -76,6 +76,7 @@ def make_config(module: str, scale: float, batch_size: int, dtype: str,
   config.data.scale = scale
   config.train.batch_size = batch_size
   config.train.grad_accum_steps = 1
+  config_checks.check(config, 'benchmark config')
   return config
 
 

@@ -11,14 +11,16 @@ neither reuses the other's work; the persistent compilation cache is not used.
 from __future__ import annotations
 
 import argparse
-import importlib
+import pathlib
 import sys
 import time
 
 import jax
 import numpy as np
 
-from goalnet_jax import checkpoints, train_state
+from goalnet_jax import checkpoints, config_checks, train_state
+
+CONFIGS = pathlib.Path(__file__).resolve().parents[1] / 'configs'  # --config names one of these
 
 
 def build(fn, key: jax.Array, compiler_options: dict | None) -> tuple[float, float, object]:
@@ -41,7 +43,11 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument('--config', default='jaad_cpu', help='a module of configs/')
   args = parser.parse_args(argv)
   jax.config.update('jax_enable_compilation_cache', False)
-  config = importlib.import_module(f'configs.{args.config}').get_config()
+  try:
+    config = config_checks.load_file(CONFIGS / f'{args.config}.py')
+  except config_checks.ConfigError as e:
+    print(f'error: {e}', file=sys.stderr)
+    return 2
   model = checkpoints.model_from_config(config)
   height, width = checkpoints.canvas_size(config)
   fn = train_state.init_fn(model, height, width, config.model.scene != 'none')

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import ml_collections
 import orbax.checkpoint as ocp
 
-from goalnet_jax import geometry, xla_defaults
+from goalnet_jax import config_checks, geometry, xla_defaults
 
 CONFIG_FILE = 'config.json'
 METRICS_FILE = 'metrics.jsonl'
@@ -54,10 +54,7 @@ class CheckpointError(Exception):
 def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
   """``GoalNet`` field values from ``config.model`` (dtype given by name in the config)."""
   kwargs = dict(config.model)
-  name = kwargs.get('dtype', 'float32')
-  if name not in DTYPES:
-    raise ValueError(f'config.model.dtype: unknown dtype {name!r}, expected one of {list(DTYPES)}')
-  kwargs['dtype'] = DTYPES[name]
+  kwargs['dtype'] = DTYPES[kwargs.get('dtype', 'float32')]
   return kwargs
 
 
@@ -96,14 +93,24 @@ def save_config(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) 
 
 
 def load_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
-  """The workdir's config; one saved before ``data.ttst_threshold`` existed gets
-  ``LEGACY_TTST_THRESHOLD``."""
+  """The workdir's config, checked (``config_checks``); one saved before
+  ``data.ttst_threshold`` existed gets ``LEGACY_TTST_THRESHOLD``."""
   path = pathlib.Path(workdir) / CONFIG_FILE
   if not path.exists():
     raise CheckpointError(f'{path}: no such file (not a training workdir)')
-  config = ml_collections.ConfigDict(json.loads(path.read_text()))
+  try:
+    fields = json.loads(path.read_text())
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise CheckpointError(f'{path}: not a readable JSON config ({e})') from None
+  if not isinstance(fields, dict):
+    raise CheckpointError(f'{path}: not a JSON object')
+  config = ml_collections.ConfigDict(fields)
   if 'data' in config and 'ttst_threshold' not in config.data:
     config.data.ttst_threshold = LEGACY_TTST_THRESHOLD
+  try:
+    config_checks.check(config, str(path))
+  except config_checks.ConfigError as e:
+    raise CheckpointError(str(e)) from None
   return config
 
 

@@ -208,8 +208,12 @@ def check_devices(config: ml_collections.ConfigDict, device_count: int,
                         'devices')
 
 
-def _one_line(error: BaseException) -> str:
-  text = error.args[0] if isinstance(error, KeyError) and error.args else str(error)
+def one_line(error: BaseException) -> str:
+  """An exception's message on one line: a KeyError's text (not its repr), also where
+  ml_collections wraps one in an AttributeError (a misspelt leaf key)."""
+  while error.args and isinstance(error.args[0], BaseException):
+    error = error.args[0]
+  text = error.args[0] if isinstance(error, KeyError) and error.args else error
   return ' '.join(str(text).split())
 
 
@@ -220,9 +224,9 @@ def _loaded(get_config: Callable[[], Any], source: str) -> ml_collections.Config
     config = get_config()
   except KeyError as e:
     # ml_collections names the key and suggests the nearest: "'trian' Did you mean "train"".
-    raise ConfigError(f'{source}: no such key {_one_line(e)}') from None
+    raise ConfigError(f'{source}: no such key {one_line(e)}') from None
   except (TypeError, ValueError, AttributeError) as e:
-    raise ConfigError(f'{source}: {_one_line(e)}') from None
+    raise ConfigError(f'{source}: {one_line(e)}') from None
   if not isinstance(config, ml_collections.ConfigDict):
     raise ConfigError(f'{source}: get_config() returned {type(config).__name__}, not a '
                       'ConfigDict')
@@ -252,4 +256,4 @@ def flag_config(flag_values, name: str = 'config') -> ml_collections.ConfigDict:
   try:
     return _loaded(lambda: flag_values[name].value, f'--{name} {path}')
   except OSError as e:  # ml_collections' wrapper of an error inside the file
-    raise ConfigError(f'--{name} {path}: {_one_line(e)}') from None
+    raise ConfigError(f'--{name} {path}: {one_line(e)}') from None

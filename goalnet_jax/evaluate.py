@@ -62,7 +62,6 @@ undefined. A window whose K boxes are degenerate all the same gives NaN, as scip
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import os
@@ -77,7 +76,8 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from goalnet_jax import baselines, data_source, metrics, readouts, sampling, windows
+from goalnet_jax import baselines, config_checks, data_source, metrics, readouts, sampling
+from goalnet_jax import windows
 from goalnet_jax.windows import OBSERVED_STEPS, Batch, split_windows
 
 COLUMNS = (('mse_15', 'MSE 0.5s'), ('mse_30', 'MSE 1.0s'), ('mse_45', 'MSE 1.5s'),
@@ -248,19 +248,6 @@ def write_results(prefix: str | pathlib.Path, name: str, result: dict[str, Any],
 # --- Command line --------------------------------------------------------------------------
 
 
-def load_config_file(path: str) -> ml_collections.ConfigDict:
-  """``get_config()`` of a config file such as ``configs/jaad.py``."""
-  file = pathlib.Path(path)
-  if not file.is_file():
-    raise EvaluationError(f'--config: no such file {file}')
-  spec = importlib.util.spec_from_file_location(f'_config_{file.stem}', file)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  if not hasattr(module, 'get_config'):
-    raise EvaluationError(f'--config: {file} has no get_config()')
-  return module.get_config()
-
-
 def readout_name(args: argparse.Namespace) -> str:
   """``--readout``, with its temperature for ``tempered``."""
   if args.readout == 'tempered':
@@ -420,7 +407,7 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     return merge_shards(args.merge, args.output)
   check_scoring_flags(args)
   shard = windows.parse_shard(args.shard) if args.shard is not None else None
-  config = load_config_file(args.config) if args.config else None
+  config = config_checks.load_file(args.config) if args.config else None
   if args.predictions is not None:
     if shard is not None:
       raise EvaluationError('--shard: scores a model or the baseline; a predictions file is '
@@ -549,8 +536,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = parse_args(argv)
   try:
     method, result, prefix = run(args)
-  except (EvaluationError, windows.SplitError, checkpoints.CheckpointError,
-          data_common.DatasetError) as e:
+  except (EvaluationError, config_checks.ConfigError, windows.SplitError,
+          checkpoints.CheckpointError, data_common.DatasetError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
   print(markdown_table(method, result), end='')

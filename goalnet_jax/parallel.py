@@ -48,10 +48,8 @@ def batch_sharded(mesh: Mesh) -> NamedSharding:
 
 
 def local_batch_size(global_batch_size: int) -> int:
-  """Per-process batch size; the global size must split evenly over processes and devices."""
-  if global_batch_size % jax.device_count():
-    raise ValueError(f'batch size {global_batch_size} is not divisible by the '
-                     f'{jax.device_count()} devices')
+  """Per-process batch size of a global size that splits evenly over the devices
+  (``config_checks.check_devices``)."""
   return global_batch_size // jax.process_count()
 
 

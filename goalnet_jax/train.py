@@ -35,6 +35,7 @@ import ml_collections
 from tqdm import tqdm
 
 from goalnet_jax import checkpoints
+from goalnet_jax import config_checks
 from goalnet_jax import data_source
 from goalnet_jax import input_pipeline
 from goalnet_jax import parallel
@@ -46,11 +47,8 @@ from goalnet_jax import xla_defaults
 # Shared with train_bbox; imported by name so that train.TrainingError etc. keep working.
 from goalnet_jax.training_common import MetricsWriter, TrainingError, ensure_dataset
 
-# What may rank workdir/best/ (train.best_metric): deterministic validation or the score, of
-# the trained weights or of their moving average.
+# The metrics of the weights' moving average (train.best_metric may rank by them).
 EMA_PREFIX = 'ema_'
-BEST_METRICS = ('cmse', 'score_cmse', EMA_PREFIX + 'cmse', EMA_PREFIX + 'score_cmse')
-STAGES = ('all', 'goalnet', 'bbox')
 DEFAULT_CONFIG = str(pathlib.Path(__file__).resolve().parents[1] / 'configs' / 'demo.py')
 
 
@@ -148,14 +146,9 @@ class Run:
 
 
 def check_best_metric(config: ml_collections.ConfigDict, best_dir: pathlib.Path) -> None:
-  """``train.best_metric`` is one the run computes, and the one that ranked ``best_dir``."""
+  """``train.best_metric`` is the metric that ranked ``best_dir`` (whether the run computes it
+  is a matter of the config: ``configs/base.COMBINATIONS``)."""
   best_metric = config.train.best_metric
-  if best_metric not in BEST_METRICS:
-    raise TrainingError(f'train.best_metric: {best_metric!r} is not one of {BEST_METRICS}')
-  if best_metric.endswith('score_cmse') and config.train.score_every <= 0:
-    raise TrainingError(f'train.best_metric {best_metric!r} needs train.score_every > 0')
-  if best_metric.startswith(EMA_PREFIX) and train_state.make_ema(config) is None:
-    raise TrainingError(f'train.best_metric {best_metric!r} needs train.ema_decay > 0')
   if best_dir.exists() and any(best_dir.iterdir()):
     # Weights ranked by one metric cannot be compared with another's (folders written before
     # train.best_metric existed were ranked by 'cmse').
@@ -356,9 +349,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
 
 def run(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[str, float]:
-  """Trains the stage(s) of ``config.stage`` ('all': GoalNet then the bbox module)."""
-  if config.stage not in STAGES:
-    raise TrainingError(f'config.stage: {config.stage!r} is not one of {STAGES}')
+  """Trains the stage(s) of ``config.stage`` ('all': GoalNet then the bbox module); ``config``
+  passed ``config_checks.check``."""
   results = {}
   if config.stage in ('all', 'goalnet'):
     results.update(train_and_evaluate(config, workdir))
@@ -375,18 +367,24 @@ def main(argv: list[str]) -> int:
   # Orbax logs every save at INFO; progress is in the bars and metrics.jsonl.
   logging.set_verbosity(logging.WARNING)
   flags_ = flags.FLAGS
-  config = flags_.config
-  # Before anything starts JAX's backend: the CPU convolutions for this canvas.
-  xla_defaults.apply(checkpoints.canvas_size(config))
-  parallel.initialize_distributed(flags_.coordinator_address, flags_.num_processes,
-                                  flags_.process_id)
-  workdir = pathlib.Path(flags_.workdir or f'workdir/{config.data.name}')
-  start = time.perf_counter()
   try:
+    config = config_checks.flag_config(flags_)
+    workdir = pathlib.Path(flags_.workdir or f'workdir/{config.data.name}')
+    if workdir.exists() and not workdir.is_dir():
+      raise TrainingError(f'--workdir {workdir}: is a file, not a folder')
+    # Before anything starts JAX's backend: the CPU convolutions for this canvas.
+    xla_defaults.apply(checkpoints.canvas_size(config))
+    parallel.initialize_distributed(flags_.coordinator_address, flags_.num_processes,
+                                    flags_.process_id)
+    config_checks.check_devices(config, jax.device_count())
+    start = time.perf_counter()
     results = run(config, workdir)
-  except (TrainingError, checkpoints.CheckpointError, data_common.DatasetError,
-          FileNotFoundError, ValueError) as e:
+  except (config_checks.ConfigError, TrainingError, checkpoints.CheckpointError,
+          data_common.DatasetError, FileNotFoundError, ValueError) as e:
     print(f'error: {e}', file=sys.stderr)
+    return 2
+  except OSError as e:  # a path under the workdir that is not what training writes there
+    print(f'error: {e.filename}: {e.strerror}' if e.filename else f'error: {e}', file=sys.stderr)
     return 2
   if jax.process_index() == 0:
     print(f'done in {time.perf_counter() - start:.0f} s; workdir {workdir.absolute()}')
@@ -399,6 +397,20 @@ def main(argv: list[str]) -> int:
     print('test-split scores (Table 2 metrics, best of 20 with TTST): python -m '
           f'goalnet_jax.evaluate --checkpoint {workdir}')
   return 0
+
+
+def parse_flags(argv: list[str]) -> list[str]:
+  """absl's flag parsing, a bad flag one line and exit code 2 like every other error of the
+  command: an override of the wrong type, or of a key the config does not have."""
+  from absl import flags
+  try:
+    return flags.FLAGS(argv)
+  except flags.Error as e:
+    message = config_checks.one_line(e)
+  except (KeyError, AttributeError) as e:  # ml_collections names the key, suggests another
+    message = f'--config: no such key {config_checks.one_line(e)}'
+  print(f'error: {message}', file=sys.stderr)
+  sys.exit(2)
 
 
 def _define_flags() -> None:
@@ -415,4 +427,4 @@ def _define_flags() -> None:
 if __name__ == '__main__':
   from absl import app
   _define_flags()
-  app.run(lambda argv: sys.exit(main(argv)))
+  app.run(lambda argv: sys.exit(main(argv)), flags_parser=parse_flags)

@@ -53,9 +53,6 @@ def inputs_and_targets(boxes: jax.Array) -> tuple[jax.Array, jax.Array]:
   return x, targets
 
 
-SELECT_BY = ('wh_mse', 'val_loss')
-
-
 def dropout_rate(config: ml_collections.ConfigDict, epoch: int) -> float:
   """Early dropout of (0-based) ``epoch``, as the authors schedule it.
 
@@ -144,9 +141,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   """Trains the bbox module per ``config.bbox``; returns the best validation metrics."""
   workdir = pathlib.Path(workdir)
   select_by = config.bbox.select_by
-  if select_by not in SELECT_BY:
-    raise training_common.TrainingError(
-        f'config.bbox.select_by: {select_by!r} is not one of {list(SELECT_BY)}')
   if jax.process_index() == 0:
     checkpoints.save_config(config, workdir)
   training_common.ensure_dataset(config)

@@ -71,16 +71,10 @@ def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
   lr = config.train.learning_rate
   warmup_steps = config.train.warmup_steps
   if config.train.lr_schedule == 'cosine':
-    if config.train.cosine_decay_steps <= warmup_steps:
-      raise TrainingError(f'train.cosine_decay_steps ({config.train.cosine_decay_steps}) must '
-                          f'exceed train.warmup_steps ({warmup_steps})')
     return optax.warmup_cosine_decay_schedule(
         init_value=lr / warmup_steps if warmup_steps > 0 else lr, peak_value=lr,
         warmup_steps=max(warmup_steps, 0), decay_steps=config.train.cosine_decay_steps,
         end_value=lr * config.train.cosine_end_factor)
-  if config.train.lr_schedule != 'step':
-    raise TrainingError(f"train.lr_schedule: {config.train.lr_schedule!r} is not 'step' or "
-                        "'cosine'")
   if warmup_steps <= 0:
     warmup = optax.constant_schedule(lr)
   else:
@@ -122,8 +116,6 @@ def make_ema(config: ml_collections.ConfigDict) -> optax.GradientTransformation 
   decay = config.train.ema_decay
   if decay == 0:
     return None
-  if not 0 < decay < 1:
-    raise TrainingError(f'train.ema_decay: {decay} is not 0 (off) or in (0, 1)')
   return optax.ema(decay, debias=True)
 
 

@@ -13,6 +13,7 @@ import jax
 from benchmarks import cases
 from benchmarks.device_run.plan import RECIPE, DeviceRunError, Plan
 from benchmarks.device_run.results import Run
+from goalnet_jax import config_checks
 
 def training_config(plan: Plan, data_dir: pathlib.Path, eval_every: int):
   """The best recipe (``configs/jaad_cpu.py``) at the plan's scale and validation sizes, with
@@ -29,6 +30,7 @@ def training_config(plan: Plan, data_dir: pathlib.Path, eval_every: int):
   config.train.log_every = min(plan.log_every, eval_every // 2)
   config.train.eval_every = config.train.score_every = eval_every
   config.train.checkpoint_every = eval_every
+  config_checks.check(config, 'device_run training config')
   return config
 
 
