@@ -1,4 +1,5 @@
-"""Training: loss goes down, exact resume, non-finite stop, config errors, plateau, frozen trunk.
+"""Training: loss goes down, exact resume, non-finite stop, plateau, frozen trunk (config errors:
+test_config_checks.py).
 
 All GoalNet tests share one small configuration (canvas 32x32, batch 4) so that the train and
 eval steps compile once per session (``steps.make_train_step`` caches on the entries of the
@@ -298,18 +299,6 @@ def test_best_folder_ranked_by_another_metric_is_an_error(data_dir, tmp_path):
     train.train_and_evaluate(config, tmp_path / 'run')
 
 
-@pytest.mark.parametrize('metric, score_every, message', [
-    ('val_loss', 5, r"train.best_metric: 'val_loss' is not one of \('cmse', 'score_cmse', "),
-    ('score_cmse', 0, r"'score_cmse' needs train.score_every > 0"),
-    ('ema_cmse', 5, r"'ema_cmse' needs train.ema_decay > 0")])
-def test_best_metric_errors(data_dir, tmp_path, metric, score_every, message):
-  config = small_config(data_dir)
-  config.train.best_metric = metric
-  config.train.score_every = score_every
-  with pytest.raises(train.TrainingError, match=message):
-    train.train_and_evaluate(config, tmp_path / 'run')
-
-
 def test_moving_average_is_validated_kept_and_resumed_exactly(data_dir, tmp_path, monkeypatch):
   config = small_config(data_dir)
   config.train.ema_decay = 0.5
@@ -411,14 +400,6 @@ def test_fresh_processes_and_a_resume_in_one_train_bit_identically(data_dir, tmp
                _params(tmp_path / 'resumed', 6))
 
 
-def test_config_typo_is_an_error_naming_the_key():
-  result = subprocess.run(
-      [sys.executable, '-m', 'goalnet_jax.train', '--config.train.bach_size=3'],
-      cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
-  assert result.returncode != 0
-  assert 'bach_size' in result.stderr
-
-
 def test_plateau_reduces_lr_after_patience(data_dir):
   config = small_config(data_dir)
   config.train.plateau_patience = 2
@@ -458,12 +439,6 @@ def test_cosine_schedule_warms_up_then_decays_to_its_end(data_dir):
   # The warm-up is the step schedule's; halfway through the cosine the rate is the mean of its
   # ends, and it stays at the end.
   np.testing.assert_allclose(got, [1e-4, 9.1e-4, 1e-3, 5.5e-4, 1e-4, 1e-4], rtol=1e-5)
-  config.train.cosine_decay_steps = 10
-  with pytest.raises(train.TrainingError, match='cosine_decay_steps .10. must exceed'):
-    train_state.learning_rate_schedule(config)
-  config.train.lr_schedule = 'linear'
-  with pytest.raises(train.TrainingError, match="lr_schedule: 'linear' is not"):
-    train_state.learning_rate_schedule(config)
 
 
 def test_frozen_trunk_has_no_optimizer_state(data_dir):
@@ -536,9 +511,6 @@ def test_bbox_stage_trains_with_early_dropout(data_dir, tmp_path, loop):
   assert best['bbox_epoch'] == chosen['epoch'] and best['bbox_wh_mse'] == chosen['wh_mse']
   step, meta = checkpoints.latest_meta(tmp_path / checkpoints.BBOX_DIR)
   assert step == chosen['epoch'] + 1 and meta['metrics'][select_by] == chosen[select_by]
-  config.bbox.select_by = 'mse'
-  with pytest.raises(train.TrainingError, match='select_by'):
-    train_bbox.train_and_evaluate(config, tmp_path / 'bad')
 
 
 def test_the_bbox_stage_does_not_import_the_goalnet_trainer():
