@@ -45,6 +45,7 @@ BBOX_DIR = 'bbox'
 # PIE setting (configs/base.py), which every dataset of this project used when that field came.
 LEGACY_TTST_THRESHOLD = 1e-4
 DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16, 'float16': jnp.float16}
+REASON_CHARS = 300  # of a failed restore's message, in the one line of its error
 
 
 class CheckpointError(Exception):
@@ -136,11 +137,44 @@ def save(mngr: ocp.CheckpointManager, step: int, item_name: str, item: Any,
             metrics=metrics)
 
 
+def _silence_abandoned_reads() -> None:
+  """Drops the "Event loop is closed" errors of a restore that failed: Orbax closes its event
+  loop on the first array that cannot be read, and tensorstore's reads of the others still
+  report to it from their threads, each an unraisable exception whose traceback Python prints
+  (dozens, after the one line of the error). Other unraisable exceptions are reported as
+  before."""
+  previous = sys.unraisablehook
+  if getattr(previous, 'drops_abandoned_reads', False):
+    return
+
+  def hook(unraisable) -> None:
+    error = unraisable.exc_value
+    if not (isinstance(error, RuntimeError) and str(error) == 'Event loop is closed'):
+      previous(unraisable)
+
+  hook.drops_abandoned_reads = True
+  sys.unraisablehook = hook
+
+
 def restore(mngr: ocp.CheckpointManager, step: int, item_name: str, target: Any = None
             ) -> tuple[Any, dict[str, Any]]:
-  """(item, meta) of checkpoint ``step``; ``target`` gives the structure and shardings."""
-  restored = mngr.restore(step, args=ocp.args.Composite(**{
-      item_name: ocp.args.StandardRestore(target), 'meta': ocp.args.JsonRestore()}))
+  """(item, meta) of checkpoint ``step``; ``target`` gives the structure and shardings.
+
+  Raises:
+    CheckpointError: the step folder is damaged (truncated or missing array files, metadata),
+      or holds another structure or shapes than ``target``; the message names the folder.
+  """
+  try:
+    restored = mngr.restore(step, args=ocp.args.Composite(**{
+        item_name: ocp.args.StandardRestore(target), 'meta': ocp.args.JsonRestore()}))
+  except (ValueError, OSError, KeyError) as e:
+    _silence_abandoned_reads()
+    # Tensorstore and Orbax say which array or file failed; a structure mismatch lists the
+    # whole tree, so the reason is cut to its start.
+    reason = config_checks.one_line(e)
+    reason = reason if len(reason) <= REASON_CHARS else reason[:REASON_CHARS] + ' ...'
+    raise CheckpointError(f'{mngr.directory / str(step)}: cannot be restored, damaged or not '
+                          f'this model\'s ({type(e).__name__}: {reason})') from None
   return restored[item_name], restored['meta']
 
 
