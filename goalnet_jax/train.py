@@ -186,11 +186,11 @@ def start(config: ml_collections.ConfigDict, workdir: pathlib.Path
     return run, state, Progress(step=int(state.step))
   try:
     state, meta = checkpoints.restore(run.periodic, latest, 'state', state)
-  except ValueError as e:
+  except checkpoints.CheckpointError as e:
     raise TrainingError(
-        f'{workdir / checkpoints.PERIODIC_DIR}: its training state is not the one this config '
-        'builds (another model, or train.ema_decay switched on or off since it was saved): '
-        f'resume with the config it was trained with, or train in a new workdir ({e})') from e
+        f'{e}; if it holds another training state than this config builds (another model, or '
+        'train.ema_decay switched on or off since it was saved), resume with the config it was '
+        'trained with, or train in a new workdir') from None
   return run, state, Progress(step=int(state.step), **meta)
 
 
