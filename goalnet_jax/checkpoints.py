@@ -30,8 +30,10 @@ import shutil
 import sys
 from typing import Any, Sequence
 
+import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 import orbax.checkpoint as ocp
 
 from goalnet_jax import config_checks, geometry, xla_defaults
@@ -63,6 +65,27 @@ def model_from_config(config: ml_collections.ConfigDict):
   """The ``GoalNet`` module described by ``config.model``."""
   from goalnet_jax import models
   return models.GoalNet(**model_kwargs(config))
+
+
+def model_shapes(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """The variables of the config's ``GoalNet`` as ``jax.ShapeDtypeStruct``s (traced, not run)."""
+  height, width = canvas_size(config)
+  maps = lambda channels: jax.ShapeDtypeStruct((1, height, width, channels), jnp.float32)
+  scene = maps(3) if config.model.scene != 'none' else None
+  return jax.eval_shape(model_from_config(config).init, jax.random.key(0), maps(15), maps(1),
+                        scene)
+
+
+def check_shapes(got: Any, want: Any, source: str, wanted_by: str) -> None:
+  """``CheckpointError`` naming the first variable that ``got`` (restored from ``source``)
+  lacks, has in excess or holds in another shape than ``want`` (what ``wanted_by`` needs)."""
+  shapes = lambda tree: {jax.tree_util.keystr(path): tuple(np.shape(leaf))
+                         for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+  got, want = shapes(got), shapes(want)
+  for name in sorted(set(got) | set(want)):
+    if got.get(name) != want.get(name):
+      raise CheckpointError(f'{source}: {name} is {got.get(name, "missing")} there and '
+                            f'{want.get(name, "missing")} in {wanted_by}')
 
 
 def canvas_size(config: ml_collections.ConfigDict) -> tuple[int, int]:
@@ -255,7 +278,12 @@ def load_for_inference(path: str | pathlib.Path
   config = load_config(workdir)
   # Before the restore below starts JAX's backend: the CPU convolutions for this canvas.
   xla_defaults.apply(canvas_size(config))
-  variables, _, _ = _restore_variables(*_model_folder(path, workdir))
+  folder, step = _model_folder(path, workdir)
+  variables, step, _ = _restore_variables(folder, step)
+  # Another model's weights (a folder copied into the wrong workdir) would load and fail at
+  # the first prediction, deep in flax.
+  check_shapes(variables, model_shapes(config), str(folder / str(step)),
+               f'the model of {workdir / CONFIG_FILE}')
   bbox_variables = None
   if _holds(workdir / BBOX_DIR):
     bbox_variables, _, _ = _restore_variables(workdir / BBOX_DIR, None)

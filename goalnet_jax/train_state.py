@@ -182,20 +182,13 @@ def start_from_checkpoint(config: ml_collections.ConfigDict, state: TrainState, 
   (progressive resolution); any other difference of the model is an error naming a parameter.
   """
   source = config.init.checkpoint
+  current = model_variables(state)
   try:
     _, variables, _ = checkpoints.load_for_inference(source)
+    checkpoints.check_shapes(variables, current, f'{source}',
+                             "this config's model (the same model.* is needed)")
   except checkpoints.CheckpointError as e:
     raise TrainingError(f'init.checkpoint: {e}') from e
-  current = model_variables(state)
-  shapes = lambda tree: {path: np.shape(leaf)
-                         for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
-  got, want = shapes(variables), shapes(current)
-  for path in sorted(set(got) | set(want), key=str):
-    if got.get(path) != want.get(path):
-      name = jax.tree_util.keystr(path)
-      raise TrainingError(
-          f'init.checkpoint {source}: {name} is {got.get(path, "missing")} there and '
-          f'{want.get(path, "missing")} in this config\'s model (the same model.* is needed)')
   variables = jax.tree.map(lambda v, c: np.asarray(v, c.dtype), variables, current)
   return state.replace(params=parallel.replicate(variables.pop('params'), mesh),
                        model_state=parallel.replicate(variables, mesh))
