@@ -208,25 +208,34 @@ def check_devices(config: ml_collections.ConfigDict, device_count: int,
                         'devices')
 
 
-def one_line(error: BaseException) -> str:
-  """An exception's message on one line: a KeyError's text (not its repr), also where
-  ml_collections wraps one in an AttributeError (a misspelt leaf key)."""
+def _innermost(error: BaseException) -> BaseException:
   while error.args and isinstance(error.args[0], BaseException):
     error = error.args[0]
+  return error
+
+
+def one_line(error: BaseException) -> str:
+  """An exception's message on one line (a KeyError's text, not its repr)."""
+  error = _innermost(error)
   text = error.args[0] if isinstance(error, KeyError) and error.args else error
   return ' '.join(str(text).split())
 
 
+def load_error_line(error: BaseException) -> str:
+  """What ml_collections raised loading a config or applying an override, on one line; a key
+  the config does not have (a KeyError, in an AttributeError for a leaf) is 'no such key' with
+  ml_collections' text: the key and the nearest ("'trian' Did you mean "train" ...")."""
+  prefix = 'no such key ' if isinstance(_innermost(error), KeyError) else ''
+  return prefix + one_line(error)
+
+
 def _loaded(get_config: Callable[[], Any], source: str) -> ml_collections.ConfigDict:
-  """``get_config()`` checked; what ml_collections raises on a misspelt key or a bad override
-  becomes the same one line."""
+  """``get_config()`` checked; what ml_collections raises on a misspelt key or a value of the
+  wrong type becomes the same one line."""
   try:
     config = get_config()
-  except KeyError as e:
-    # ml_collections names the key and suggests the nearest: "'trian' Did you mean "train"".
-    raise ConfigError(f'{source}: no such key {one_line(e)}') from None
-  except (TypeError, ValueError, AttributeError) as e:
-    raise ConfigError(f'{source}: {one_line(e)}') from None
+  except (KeyError, AttributeError, TypeError, ValueError) as e:
+    raise ConfigError(f'{source}: {load_error_line(e)}') from None
   if not isinstance(config, ml_collections.ConfigDict):
     raise ConfigError(f'{source}: get_config() returned {type(config).__name__}, not a '
                       'ConfigDict')

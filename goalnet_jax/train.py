@@ -359,14 +359,15 @@ def run(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[s
   return results
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str], flag_values=None) -> int:
+  """The command: trains as the parsed ``flag_values`` say (default: absl's ``FLAGS``)."""
   from absl import flags
   from absl import logging
   from data_prep import common as data_common
   del argv
   # Orbax logs every save at INFO; progress is in the bars and metrics.jsonl.
   logging.set_verbosity(logging.WARNING)
-  flags_ = flags.FLAGS
+  flags_ = flags.FLAGS if flag_values is None else flag_values
   try:
     config = config_checks.flag_config(flags_)
     workdir = pathlib.Path(flags_.workdir or f'workdir/{config.data.name}')
@@ -399,32 +400,41 @@ def main(argv: list[str]) -> int:
   return 0
 
 
-def parse_flags(argv: list[str]) -> list[str]:
-  """absl's flag parsing, a bad flag one line and exit code 2 like every other error of the
-  command: an override of the wrong type, or of a key the config does not have."""
+def parse_flags(argv: list[str], flag_values=None) -> list[str]:
+  """absl's flag parsing (of ``flag_values``, default ``FLAGS``), a bad flag one line and exit
+  code 2 like every other error of the command: an override of the wrong type, or of a key the
+  config does not have."""
   from absl import flags
   try:
-    return flags.FLAGS(argv)
+    return (flags.FLAGS if flag_values is None else flag_values)(argv)
   except flags.Error as e:
     message = config_checks.one_line(e)
-  except (KeyError, AttributeError) as e:  # ml_collections names the key, suggests another
-    message = f'--config: no such key {config_checks.one_line(e)}'
+  except (KeyError, AttributeError) as e:  # an override of a key the config does not have
+    message = f'--config: {config_checks.load_error_line(e)}'
   print(f'error: {message}', file=sys.stderr)
   sys.exit(2)
 
 
-def _define_flags() -> None:
+def define_flags(flag_values=None, argv: list[str] | None = None) -> None:
+  """The command's flags, in ``flag_values`` (default: absl's ``FLAGS``) for the command line
+  ``argv`` (default: ``sys.argv``), whose ``--config.key=value`` overrides become flags too;
+  the tests parse command lines of their own."""
   from absl import flags
   from ml_collections import config_flags
+  flag_values = flags.FLAGS if flag_values is None else flag_values
   config_flags.DEFINE_config_file('config', DEFAULT_CONFIG, 'Training configuration file.',
-                                  lock_config=True)
-  flags.DEFINE_string('workdir', None, 'Output folder (default: workdir/<dataset name>).')
-  flags.DEFINE_string('coordinator_address', '', 'host:port of process 0 (multi-process).')
-  flags.DEFINE_integer('num_processes', 1, 'Number of processes (multi-process).')
-  flags.DEFINE_integer('process_id', 0, 'Index of this process (multi-process).')
+                                  flag_values=flag_values, lock_config=True, sys_argv=argv)
+  flags.DEFINE_string('workdir', None, 'Output folder (default: workdir/<dataset name>).',
+                      flag_values=flag_values)
+  flags.DEFINE_string('coordinator_address', '', 'host:port of process 0 (multi-process).',
+                      flag_values=flag_values)
+  flags.DEFINE_integer('num_processes', 1, 'Number of processes (multi-process).',
+                       flag_values=flag_values)
+  flags.DEFINE_integer('process_id', 0, 'Index of this process (multi-process).',
+                       flag_values=flag_values)
 
 
 if __name__ == '__main__':
   from absl import app
-  _define_flags()
+  define_flags()
   app.run(lambda argv: sys.exit(main(argv)), flags_parser=parse_flags)
