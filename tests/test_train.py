@@ -1,5 +1,5 @@
 """Training: loss goes down, exact resume, non-finite stop, plateau, frozen trunk (config errors:
-test_config_checks.py).
+test_bad_inputs.py).
 
 All GoalNet tests share one small configuration (canvas 32x32, batch 4) so that the train and
 eval steps compile once per session (``steps.make_train_step`` caches on the entries of the
