@@ -115,11 +115,11 @@ class OneOf:
 @dataclasses.dataclass(frozen=True)
 class Kind:
   """A value of one Python type (``str``, ``bool``), named for the message."""
-  type: type
+  python_type: type
   name: str
 
   def allows(self, value: Any) -> bool:
-    return isinstance(value, self.type)
+    return isinstance(value, self.python_type)
 
   def allowed(self) -> str:
     return self.name
@@ -171,14 +171,16 @@ def problems(config: Mapping[str, Any] | ml_collections.ConfigDict) -> list[str]
   """Every key of ``config`` that no rule allows, as ``key=value: what is allowed`` lines."""
   rules, combinations = _rules()
   values = dict(flat(config))
-  found = []
+  found, bad = [], set()
   for key, value in values.items():
     rule = rules.get(key)
     if rule is None:
       found.append(f'{key}={value!r}: not a key of this version\'s configs (configs/base.py)')
     elif not rule.allows(value):
       found.append(f'{key}={value!r}: must be {rule.allowed()}')
-  bad = {line.partition('=')[0] for line in found}
+    else:
+      continue
+    bad.add(key)
   for combination in combinations:
     keys = (combination.key, *combination.others)
     if any(key not in values or key in bad for key in keys):
@@ -201,8 +203,8 @@ def check(config: Mapping[str, Any] | ml_collections.ConfigDict, source: str = '
 def check_devices(config: ml_collections.ConfigDict, device_count: int,
                   source: str = 'config') -> None:
   """The global batches split evenly over the ``device_count`` devices (``parallel``)."""
-  for key in ('train.batch_size', 'train.eval_batch_size'):
-    size = config[key.split('.')[0]][key.split('.')[1]]
+  for key, size in (('train.batch_size', config.train.batch_size),
+                    ('train.eval_batch_size', config.train.eval_batch_size)):
     if size % device_count:
       raise ConfigError(f'{source}: {key}={size!r}: must be divisible by the {device_count} '
                         'devices')

@@ -60,7 +60,7 @@ def _wrong_values(rule) -> tuple:
     return (WRONG_WORD, 1)
   if isinstance(rule, config_checks.ListOf):
     return (0, 'x', [-1, math.nan])
-  return (0, None) if rule.type is bool else (0, True)  # config_checks.Kind
+  return (0, None) if rule.python_type is bool else (0, True)  # config_checks.Kind
 
 
 CASES = [(name, key) for name, config in _configs().items()
