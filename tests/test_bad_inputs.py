@@ -2,8 +2,9 @@
 entry point.
 
 Every key of every config file is tried with wrong values through ``config_checks.problems``
-(in-process, fast); a few command lines run as the user runs them, in parallel, because each
-process start costs seconds.
+(in-process, fast), and so is the ``train`` command line (its flags parsed in a FlagValues of
+its own); two processes run as the user runs them, in parallel, because each start costs
+seconds.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ import subprocess
 import sys
 
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 from configs import base
