@@ -7,7 +7,8 @@ combinations in ``configs/base.COMBINATIONS``); this module holds the kinds of r
 them. Every way a config comes in passes through ``check``: ``train``'s ``--config`` flag
 (``flag_config``), ``evaluate --config`` (``load_file``), a checkpoint's ``config.json``
 (``checkpoints.load_config``: predict, evaluate, export, visualize, ``init.checkpoint``) and
-the benchmarks' configs. The code that uses a value trusts it.
+the benchmarks' configs; ``train`` also checks its batches against the devices
+(``check_devices``) once JAX knows them. The code that uses a value trusts it.
 
 A checkpoint's ``config.json`` may lack keys (written before they existed): the keys present
 are checked, and a combination only when all of its keys are there. A key no rule knows is an
@@ -50,9 +51,10 @@ def _is_number(value: Any) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class Number:
-  """An integer (``integer``) or a finite number from ``low`` to ``high`` (None: unbounded;
-  ``exclude``: the ends left out, e.g. '(]'), or one of ``also``: values outside the range that
-  mean something of their own, as (value, meaning) pairs (``((-1, 'all'),)``)."""
+  """An integer (``integer``) or a finite number from ``low`` to ``high`` (None: unbounded),
+  the ends in or out as the brackets of ``exclude`` say ('(]': low out, high in), or one of
+  ``also``: values outside the range that mean something of their own, as (value, meaning)
+  pairs (``((-1, 'all'),)``)."""
   integer: bool
   low: float | None = None
   high: float | None = None
