@@ -52,13 +52,13 @@ def _is_number(value: Any) -> bool:
 @dataclasses.dataclass(frozen=True)
 class Number:
   """An integer (``integer``) or a finite number from ``low`` to ``high`` (None: unbounded),
-  the ends in or out as the brackets of ``exclude`` say ('(]': low out, high in), or one of
+  the ends in or out as ``brackets`` say ('(]': low out, high in), or one of
   ``also``: values outside the range that mean something of their own, as (value, meaning)
   pairs (``((-1, 'all'),)``)."""
   integer: bool
   low: float | None = None
   high: float | None = None
-  exclude: str = '[]'
+  brackets: str = '[]'
   odd: bool = False
   also: tuple[tuple[Any, str], ...] = ()
 
@@ -69,10 +69,10 @@ class Number:
       return False
     if self.integer and not isinstance(value, int):
       return False
-    if self.low is not None and (value < self.low or (self.exclude[0] == '(' and
+    if self.low is not None and (value < self.low or (self.brackets[0] == '(' and
                                                       value == self.low)):
       return False
-    if self.high is not None and (value > self.high or (self.exclude[1] == ')' and
+    if self.high is not None and (value > self.high or (self.brackets[1] == ')' and
                                                         value == self.high)):
       return False
     return not self.odd or value % 2 == 1
@@ -80,11 +80,11 @@ class Number:
   def allowed(self) -> str:
     kind = 'an odd integer' if self.odd else 'an integer' if self.integer else 'a finite number'
     if self.low is not None and self.high is not None:
-      text = f'{kind} in {self.exclude[0]}{self.low:g}, {self.high:g}{self.exclude[1]}'
+      text = f'{kind} in {self.brackets[0]}{self.low:g}, {self.high:g}{self.brackets[1]}'
     elif self.low is not None:
-      text = f'{kind} {">" if self.exclude[0] == "(" else ">="} {self.low:g}'
+      text = f'{kind} {">" if self.brackets[0] == "(" else ">="} {self.low:g}'
     elif self.high is not None:
-      text = f'{kind} {"<" if self.exclude[1] == ")" else "<="} {self.high:g}'
+      text = f'{kind} {"<" if self.brackets[1] == ")" else "<="} {self.high:g}'
     else:
       text = kind
     return text + ''.join(f', or {special!r} ({meaning})' for special, meaning in self.also)
@@ -97,9 +97,9 @@ def integer(low: int | None = None, *, odd: bool = False,
   return Number(True, low, odd=odd, also=tuple((also or {}).items()))
 
 
-def real(low: float | None = None, high: float | None = None, exclude: str = '[]') -> Number:
-  """A finite number in ``low``..``high`` (None: unbounded), ends ``exclude`` as in '(]'."""
-  return Number(False, low, high, exclude)
+def real(low: float | None = None, high: float | None = None, brackets: str = '[]') -> Number:
+  """A finite number in ``low``..``high`` (None: unbounded), ends as ``brackets`` say ('(]')."""
+  return Number(False, low, high, brackets)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,7 +156,7 @@ FLAG = Kind(bool, 'True or False')
 TEXT = Kind(str, 'a string')
 COUNT = integer(1)                # sizes, intervals in steps
 STEPS = integer(0)                # steps, epochs, seeds, worker counts: 0 legal
-POSITIVE = real(0, exclude='(]')  # rates, scales, sigmas
+POSITIVE = real(0, brackets='(]')  # rates, scales, sigmas
 FRACTION = real(0, 1, '[)')       # thresholds, decays, dropout
 
 
