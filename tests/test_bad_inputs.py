@@ -28,9 +28,12 @@ from tests.conftest import REPO_ROOT
 
 import helpers
 
-# Failed restores leave tensorstore reads behind, whose errors reach pytest's unraisable hook
-# (in a command line, checkpoints drops them).
-pytestmark = pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning')
+pytestmark = [
+    # Failed restores leave tensorstore reads behind, whose errors reach pytest's unraisable
+    # hook (in a command line, checkpoints drops them).
+    pytest.mark.filterwarnings('ignore::pytest.PytestUnraisableExceptionWarning'),
+    # ml_collections' config_flags loads a config file with importlib's load_module().
+    pytest.mark.filterwarnings('ignore:the load_module:DeprecationWarning')]
 CONFIG_FILES = sorted(p.stem for p in (REPO_ROOT / 'configs').glob('*.py')
                       if p.stem != '__init__')
 WRONG_NUMBERS = (0, -1, math.nan, 'x')
