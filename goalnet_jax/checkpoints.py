@@ -161,11 +161,11 @@ def save(mngr: ocp.CheckpointManager, step: int, item_name: str, item: Any,
 
 
 def _silence_abandoned_reads() -> None:
-  """Drops the "Event loop is closed" errors of a restore that failed: Orbax closes its event
-  loop on the first array that cannot be read, and tensorstore's reads of the others still
-  report to it from their threads, each an unraisable exception whose traceback Python prints
-  (dozens, after the one line of the error). Other unraisable exceptions are reported as
-  before."""
+  """Drops the "Event loop is closed" errors of a restore that failed, from now on in this
+  process: Orbax closes its event loop on the first array that cannot be read, and
+  tensorstore's reads of the others still report to it from their threads, each an
+  unraisable exception whose traceback Python prints (dozens, around the one line of the
+  error). Other unraisable exceptions are reported as before."""
   previous = sys.unraisablehook
   if getattr(previous, 'drops_abandoned_reads', False):
     return
@@ -187,11 +187,13 @@ def restore(mngr: ocp.CheckpointManager, step: int, item_name: str, target: Any 
     CheckpointError: the step folder is damaged (truncated or missing array files, metadata),
       or holds another structure or shapes than ``target``; the message names the folder.
   """
+  # Before the restore, not on its failure: the abandoned reads may report while the error is
+  # still on its way up through Orbax.
+  _silence_abandoned_reads()
   try:
     restored = mngr.restore(step, args=ocp.args.Composite(**{
         item_name: ocp.args.StandardRestore(target), 'meta': ocp.args.JsonRestore()}))
   except (ValueError, OSError, KeyError) as e:
-    _silence_abandoned_reads()
     # Tensorstore and Orbax say which array or file failed; a structure mismatch lists the
     # whole tree, so the reason is cut to its start.
     reason = config_checks.one_line(e)
