@@ -30,11 +30,13 @@ import shutil
 import sys
 from typing import Any, Sequence
 
+import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 import orbax.checkpoint as ocp
 
-from goalnet_jax import geometry, xla_defaults
+from goalnet_jax import config_checks, geometry, xla_defaults
 
 CONFIG_FILE = 'config.json'
 METRICS_FILE = 'metrics.jsonl'
@@ -47,6 +49,7 @@ LEGACY_TTST_THRESHOLD = 1e-4
 DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16, 'float16': jnp.float16}
 # config.model.kind: GoalNet, or the authors' deterministic GoalNet-Det (SPEC §4b).
 MODEL_KINDS = ('goalnet', 'det')
+REASON_CHARS = 300  # of a failed restore's message, in the one line of its error
 
 
 class CheckpointError(Exception):
@@ -56,20 +59,14 @@ class CheckpointError(Exception):
 def model_kind(config: ml_collections.ConfigDict) -> str:
   """``config.model.kind``, one of ``MODEL_KINDS``; 'goalnet' in a config saved before the key
   existed."""
-  kind = config.model.get('kind', 'goalnet')
-  if kind not in MODEL_KINDS:
-    raise ValueError(f'config.model.kind: unknown kind {kind!r}, expected one of {MODEL_KINDS}')
-  return kind
+  return config.model.get('kind', 'goalnet')
 
 
 def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
   """The model's field values from ``config.model``: all but ``kind``, dtype given by name."""
   kwargs = dict(config.model)
   kwargs.pop('kind', None)
-  name = kwargs.get('dtype', 'float32')
-  if name not in DTYPES:
-    raise ValueError(f'config.model.dtype: unknown dtype {name!r}, expected one of {list(DTYPES)}')
-  kwargs['dtype'] = DTYPES[name]
+  kwargs['dtype'] = DTYPES[kwargs.get('dtype', 'float32')]
   return kwargs
 
 
@@ -78,6 +75,26 @@ def model_from_config(config: ml_collections.ConfigDict):
   from goalnet_jax import models
   model_class = {'goalnet': models.GoalNet, 'det': models.GoalNetDet}[model_kind(config)]
   return model_class(**model_kwargs(config))
+
+
+def model_shapes(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """The variables of the config's model as ``jax.ShapeDtypeStruct``s (traced, not run)."""
+  from goalnet_jax import models
+  model = model_from_config(config)
+  return jax.eval_shape(
+      lambda: model.init(jax.random.key(0), *models.init_inputs(model, *canvas_size(config))))
+
+
+def check_shapes(got: Any, want: Any, source: str, wanted_by: str) -> None:
+  """``CheckpointError`` naming the first variable that ``got`` (restored from ``source``)
+  lacks, has in excess or holds in another shape than ``want`` (what ``wanted_by`` needs)."""
+  shapes = lambda tree: {jax.tree_util.keystr(path): tuple(np.shape(leaf))
+                         for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+  got, want = shapes(got), shapes(want)
+  for name in sorted(set(got) | set(want)):
+    if got.get(name) != want.get(name):
+      raise CheckpointError(f'{source}: {name} is {got.get(name, "missing")} there and '
+                            f'{want.get(name, "missing")} in {wanted_by}')
 
 
 def canvas_size(config: ml_collections.ConfigDict) -> tuple[int, int]:
@@ -109,14 +126,24 @@ def save_config(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) 
 
 
 def load_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
-  """The workdir's config; one saved before ``data.ttst_threshold`` existed gets
-  ``LEGACY_TTST_THRESHOLD``."""
+  """The workdir's config, checked (``config_checks``); one saved before
+  ``data.ttst_threshold`` existed gets ``LEGACY_TTST_THRESHOLD``."""
   path = pathlib.Path(workdir) / CONFIG_FILE
   if not path.exists():
     raise CheckpointError(f'{path}: no such file (not a training workdir)')
-  config = ml_collections.ConfigDict(json.loads(path.read_text()))
+  try:
+    fields = json.loads(path.read_text())
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise CheckpointError(f'{path}: not a readable JSON config ({e})') from None
+  if not isinstance(fields, dict):
+    raise CheckpointError(f'{path}: not a JSON object')
+  config = ml_collections.ConfigDict(fields)
   if 'data' in config and 'ttst_threshold' not in config.data:
     config.data.ttst_threshold = LEGACY_TTST_THRESHOLD
+  try:
+    config_checks.check(config, str(path))
+  except config_checks.ConfigError as e:
+    raise CheckpointError(str(e)) from None
   return config
 
 
@@ -142,11 +169,46 @@ def save(mngr: ocp.CheckpointManager, step: int, item_name: str, item: Any,
             metrics=metrics)
 
 
+def _silence_abandoned_reads() -> None:
+  """Drops the "Event loop is closed" errors of a restore that failed, from now on in this
+  process: Orbax closes its event loop on the first array that cannot be read, and
+  tensorstore's reads of the others still report to it from their threads, each an
+  unraisable exception whose traceback Python prints (dozens, around the one line of the
+  error). Other unraisable exceptions are reported as before."""
+  previous = sys.unraisablehook
+  if getattr(previous, 'drops_abandoned_reads', False):
+    return
+
+  def hook(unraisable) -> None:
+    error = unraisable.exc_value
+    if not (isinstance(error, RuntimeError) and str(error) == 'Event loop is closed'):
+      previous(unraisable)
+
+  hook.drops_abandoned_reads = True
+  sys.unraisablehook = hook
+
+
 def restore(mngr: ocp.CheckpointManager, step: int, item_name: str, target: Any = None
             ) -> tuple[Any, dict[str, Any]]:
-  """(item, meta) of checkpoint ``step``; ``target`` gives the structure and shardings."""
-  restored = mngr.restore(step, args=ocp.args.Composite(**{
-      item_name: ocp.args.StandardRestore(target), 'meta': ocp.args.JsonRestore()}))
+  """(item, meta) of checkpoint ``step``; ``target`` gives the structure and shardings.
+
+  Raises:
+    CheckpointError: the step folder is damaged (truncated or missing array files, metadata),
+      or holds another structure or shapes than ``target``; the message names the folder.
+  """
+  # Before the restore, not on its failure: the abandoned reads may report while the error is
+  # still on its way up through Orbax.
+  _silence_abandoned_reads()
+  try:
+    restored = mngr.restore(step, args=ocp.args.Composite(**{
+        item_name: ocp.args.StandardRestore(target), 'meta': ocp.args.JsonRestore()}))
+  except (ValueError, OSError, KeyError) as e:
+    # Tensorstore and Orbax say which array or file failed; a structure mismatch lists the
+    # whole tree, so the reason is cut to its start.
+    reason = config_checks.one_line(e)
+    reason = reason if len(reason) <= REASON_CHARS else reason[:REASON_CHARS] + ' ...'
+    raise CheckpointError(f'{mngr.directory / str(step)}: cannot be restored, damaged or not '
+                          f'this model\'s ({type(e).__name__}: {reason})') from None
   return restored[item_name], restored['meta']
 
 
@@ -227,7 +289,12 @@ def load_for_inference(path: str | pathlib.Path
   config = load_config(workdir)
   # Before the restore below starts JAX's backend: the CPU convolutions for this canvas.
   xla_defaults.apply(canvas_size(config))
-  variables, _, _ = _restore_variables(*_model_folder(path, workdir))
+  folder, step = _model_folder(path, workdir)
+  variables, step, _ = _restore_variables(folder, step)
+  # Another model's weights (a folder copied into the wrong workdir) would load and fail at
+  # the first prediction, deep in flax.
+  check_shapes(variables, model_shapes(config), str(folder / str(step)),
+               f'the model of {workdir / CONFIG_FILE}')
   bbox_variables = None
   if _holds(workdir / BBOX_DIR):
     bbox_variables, _, _ = _restore_variables(workdir / BBOX_DIR, None)

@@ -401,6 +401,16 @@ BBOX_HIDDEN = (BBOX_IN + BBOX_OUT) // 2
 BBOX_LN_EPS = 1e-5
 
 
+def init_inputs(model: GoalNetBase, height: int, width: int) -> tuple[jax.Array | None, ...]:
+  """Zero inputs of ``model.init`` at a (height, width) canvas, batch 1: the observed maps,
+  GoalNet's goal map (GoalNet-Det takes none), and the scene where the model has one."""
+  maps = lambda channels: jnp.zeros((1, height, width, channels), jnp.float32)
+  scene = maps(3) if model.scene != 'none' else None
+  if isinstance(model, GoalNetDet):
+    return maps(OBSERVED_STEPS), scene
+  return maps(OBSERVED_STEPS), maps(1), scene
+
+
 def dropout(x: jax.Array, rate: jax.Array | float, rng: jax.Array) -> jax.Array:
   """Inverted dropout whose ``rate`` may be a traced scalar in [0, 1)."""
   keep = 1.0 - jnp.asarray(rate, x.dtype)

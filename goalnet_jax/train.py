@@ -37,6 +37,7 @@ import ml_collections
 from tqdm import tqdm
 
 from goalnet_jax import checkpoints
+from goalnet_jax import config_checks
 from goalnet_jax import data_source
 from goalnet_jax import input_pipeline
 from goalnet_jax import parallel
@@ -48,11 +49,8 @@ from goalnet_jax import xla_defaults
 # Shared with train_bbox; imported by name so that train.TrainingError etc. keep working.
 from goalnet_jax.training_common import MetricsWriter, TrainingError, ensure_dataset
 
-# What may rank workdir/best/ (train.best_metric): deterministic validation or the score, of
-# the trained weights or of their moving average.
+# The metrics of the weights' moving average (train.best_metric may rank by them).
 EMA_PREFIX = 'ema_'
-BEST_METRICS = ('cmse', 'score_cmse', EMA_PREFIX + 'cmse', EMA_PREFIX + 'score_cmse')
-STAGES = ('all', 'goalnet', 'bbox')
 DEFAULT_CONFIG = str(pathlib.Path(__file__).resolve().parents[1] / 'configs' / 'demo.py')
 
 
@@ -150,23 +148,9 @@ class Run:
 
 
 def check_best_metric(config: ml_collections.ConfigDict, best_dir: pathlib.Path) -> None:
-  """``train.best_metric`` is one the run computes, and the one that ranked ``best_dir``; a
-  GoalNet-Det run scores no best of K."""
+  """``train.best_metric`` is the metric that ranked ``best_dir`` (whether the run computes it
+  is a matter of the config: ``configs/base.COMBINATIONS``)."""
   best_metric = config.train.best_metric
-  if best_metric not in BEST_METRICS:
-    raise TrainingError(f'train.best_metric: {best_metric!r} is not one of {BEST_METRICS}')
-  if checkpoints.model_kind(config) == 'det' and (config.train.score_every > 0
-                                                  or best_metric.endswith('score_cmse')):
-    # Its one future is what validation scores; the best of K with TTST needs sampled goals.
-    raise TrainingError(
-        "model.kind 'det': GoalNet-Det predicts one future, whose C_MSE every validation "
-        "computes ('cmse'); it samples no goals for a best of K: set train.score_every=0 "
-        f"(got {config.train.score_every}) and train.best_metric to 'cmse' or 'ema_cmse' "
-        f'(got {best_metric!r})')
-  if best_metric.endswith('score_cmse') and config.train.score_every <= 0:
-    raise TrainingError(f'train.best_metric {best_metric!r} needs train.score_every > 0')
-  if best_metric.startswith(EMA_PREFIX) and train_state.make_ema(config) is None:
-    raise TrainingError(f'train.best_metric {best_metric!r} needs train.ema_decay > 0')
   if best_dir.exists() and any(best_dir.iterdir()):
     # Weights ranked by one metric cannot be compared with another's (folders written before
     # train.best_metric existed were ranked by 'cmse').
@@ -204,11 +188,11 @@ def start(config: ml_collections.ConfigDict, workdir: pathlib.Path
     return run, state, Progress(step=int(state.step))
   try:
     state, meta = checkpoints.restore(run.periodic, latest, 'state', state)
-  except ValueError as e:
+  except checkpoints.CheckpointError as e:
     raise TrainingError(
-        f'{workdir / checkpoints.PERIODIC_DIR}: its training state is not the one this config '
-        'builds (another model, or train.ema_decay switched on or off since it was saved): '
-        f'resume with the config it was trained with, or train in a new workdir ({e})') from e
+        f'{e}; if it holds another training state than this config builds (another model, or '
+        'train.ema_decay switched on or off since it was saved), resume with the config it was '
+        'trained with, or train in a new workdir') from None
   return run, state, Progress(step=int(state.step), **meta)
 
 
@@ -367,9 +351,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
 
 
 def run(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[str, float]:
-  """Trains the stage(s) of ``config.stage`` ('all': GoalNet then the bbox module)."""
-  if config.stage not in STAGES:
-    raise TrainingError(f'config.stage: {config.stage!r} is not one of {STAGES}')
+  """Trains the stage(s) of ``config.stage`` ('all': GoalNet then the bbox module); ``config``
+  passed ``config_checks.check``."""
   results = {}
   if config.stage in ('all', 'goalnet'):
     results.update(train_and_evaluate(config, workdir))
@@ -378,26 +361,33 @@ def run(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict[s
   return results
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str], flag_values=None) -> int:
+  """The command: trains as the parsed ``flag_values`` say (default: absl's ``FLAGS``)."""
   from absl import flags
   from absl import logging
   from data_prep import common as data_common
   del argv
   # Orbax logs every save at INFO; progress is in the bars and metrics.jsonl.
   logging.set_verbosity(logging.WARNING)
-  flags_ = flags.FLAGS
-  config = flags_.config
-  # Before anything starts JAX's backend: the CPU convolutions for this canvas.
-  xla_defaults.apply(checkpoints.canvas_size(config))
-  parallel.initialize_distributed(flags_.coordinator_address, flags_.num_processes,
-                                  flags_.process_id)
-  workdir = pathlib.Path(flags_.workdir or f'workdir/{config.data.name}')
-  start = time.perf_counter()
+  flags_ = flags.FLAGS if flag_values is None else flag_values
   try:
+    config = config_checks.flag_config(flags_)
+    workdir = pathlib.Path(flags_.workdir or f'workdir/{config.data.name}')
+    if workdir.exists() and not workdir.is_dir():
+      raise TrainingError(f'--workdir {workdir}: is a file, not a folder')
+    # Before anything starts JAX's backend: the CPU convolutions for this canvas.
+    xla_defaults.apply(checkpoints.canvas_size(config))
+    parallel.initialize_distributed(flags_.coordinator_address, flags_.num_processes,
+                                    flags_.process_id)
+    config_checks.check_devices(config, jax.device_count())
+    start = time.perf_counter()
     results = run(config, workdir)
-  except (TrainingError, checkpoints.CheckpointError, data_common.DatasetError,
-          FileNotFoundError, ValueError) as e:
+  except (config_checks.ConfigError, TrainingError, checkpoints.CheckpointError,
+          data_common.DatasetError, FileNotFoundError, ValueError) as e:
     print(f'error: {e}', file=sys.stderr)
+    return 2
+  except OSError as e:  # a path under the workdir that is not what training writes there
+    print(f'error: {e.filename}: {e.strerror}' if e.filename else f'error: {e}', file=sys.stderr)
     return 2
   if jax.process_index() == 0:
     print(f'done in {time.perf_counter() - start:.0f} s; workdir {workdir.absolute()}')
@@ -413,18 +403,41 @@ def main(argv: list[str]) -> int:
   return 0
 
 
-def _define_flags() -> None:
+def parse_flags(argv: list[str], flag_values=None) -> list[str]:
+  """absl's flag parsing (of ``flag_values``, default ``FLAGS``), a bad flag one line and exit
+  code 2 like every other error of the command: an override of the wrong type, or of a key the
+  config does not have."""
+  from absl import flags
+  try:
+    return (flags.FLAGS if flag_values is None else flag_values)(argv)
+  except flags.Error as e:
+    message = config_checks.one_line(e)
+  except (KeyError, AttributeError) as e:  # an override of a key the config does not have
+    message = f'--config: {config_checks.load_error_line(e)}'
+  print(f'error: {message}', file=sys.stderr)
+  sys.exit(2)
+
+
+def define_flags(flag_values=None, argv: list[str] | None = None) -> None:
+  """The command's flags, in ``flag_values`` (default: absl's ``FLAGS``) for the command line
+  ``argv`` (default: ``sys.argv``), whose ``--config.key=value`` overrides become flags too;
+  the tests parse command lines of their own."""
   from absl import flags
   from ml_collections import config_flags
+  flag_values = flags.FLAGS if flag_values is None else flag_values
   config_flags.DEFINE_config_file('config', DEFAULT_CONFIG, 'Training configuration file.',
-                                  lock_config=True)
-  flags.DEFINE_string('workdir', None, 'Output folder (default: workdir/<dataset name>).')
-  flags.DEFINE_string('coordinator_address', '', 'host:port of process 0 (multi-process).')
-  flags.DEFINE_integer('num_processes', 1, 'Number of processes (multi-process).')
-  flags.DEFINE_integer('process_id', 0, 'Index of this process (multi-process).')
+                                  flag_values=flag_values, lock_config=True, sys_argv=argv)
+  flags.DEFINE_string('workdir', None, 'Output folder (default: workdir/<dataset name>).',
+                      flag_values=flag_values)
+  flags.DEFINE_string('coordinator_address', '', 'host:port of process 0 (multi-process).',
+                      flag_values=flag_values)
+  flags.DEFINE_integer('num_processes', 1, 'Number of processes (multi-process).',
+                       flag_values=flag_values)
+  flags.DEFINE_integer('process_id', 0, 'Index of this process (multi-process).',
+                       flag_values=flag_values)
 
 
 if __name__ == '__main__':
   from absl import app
-  _define_flags()
-  app.run(lambda argv: sys.exit(main(argv)))
+  define_flags()
+  app.run(lambda argv: sys.exit(main(argv)), flags_parser=parse_flags)

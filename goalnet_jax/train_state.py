@@ -72,16 +72,10 @@ def learning_rate_schedule(config: ml_collections.ConfigDict) -> optax.Schedule:
   lr = config.train.learning_rate
   warmup_steps = config.train.warmup_steps
   if config.train.lr_schedule == 'cosine':
-    if config.train.cosine_decay_steps <= warmup_steps:
-      raise TrainingError(f'train.cosine_decay_steps ({config.train.cosine_decay_steps}) must '
-                          f'exceed train.warmup_steps ({warmup_steps})')
     return optax.warmup_cosine_decay_schedule(
         init_value=lr / warmup_steps if warmup_steps > 0 else lr, peak_value=lr,
         warmup_steps=max(warmup_steps, 0), decay_steps=config.train.cosine_decay_steps,
         end_value=lr * config.train.cosine_end_factor)
-  if config.train.lr_schedule != 'step':
-    raise TrainingError(f"train.lr_schedule: {config.train.lr_schedule!r} is not 'step' or "
-                        "'cosine'")
   if warmup_steps <= 0:
     warmup = optax.constant_schedule(lr)
   else:
@@ -123,8 +117,6 @@ def make_ema(config: ml_collections.ConfigDict) -> optax.GradientTransformation 
   decay = config.train.ema_decay
   if decay == 0:
     return None
-  if not 0 < decay < 1:
-    raise TrainingError(f'train.ema_decay: {decay} is not 0 (off) or in (0, 1)')
   return optax.ema(decay, debias=True)
 
 
@@ -191,20 +183,13 @@ def start_from_checkpoint(config: ml_collections.ConfigDict, state: TrainState, 
   (progressive resolution); any other difference of the model is an error naming a parameter.
   """
   source = config.init.checkpoint
+  current = model_variables(state)
   try:
     _, variables, _ = checkpoints.load_for_inference(source)
+    checkpoints.check_shapes(variables, current, f'{source}',
+                             "this config's model (the same model.* is needed)")
   except checkpoints.CheckpointError as e:
     raise TrainingError(f'init.checkpoint: {e}') from e
-  current = model_variables(state)
-  shapes = lambda tree: {path: np.shape(leaf)
-                         for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
-  got, want = shapes(variables), shapes(current)
-  for path in sorted(set(got) | set(want), key=str):
-    if got.get(path) != want.get(path):
-      name = jax.tree_util.keystr(path)
-      raise TrainingError(
-          f'init.checkpoint {source}: {name} is {got.get(path, "missing")} there and '
-          f'{want.get(path, "missing")} in this config\'s model (the same model.* is needed)')
   variables = jax.tree.map(lambda v, c: np.asarray(v, c.dtype), variables, current)
   return state.replace(params=parallel.replicate(variables.pop('params'), mesh),
                        model_state=parallel.replicate(variables, mesh))
@@ -242,13 +227,7 @@ def init_fn(model, height: int, width: int, with_scene: bool
 
   def init(rng):
     init_rng, state_rng = jax.random.split(rng)
-    obs = jnp.zeros((1, height, width, NUM_OBSERVED), jnp.float32)
-    scene = jnp.zeros((1, height, width, 3), jnp.float32) if with_scene else None
-    if isinstance(model, models.GoalNetDet):  # no goal map
-      variables = model.init(init_rng, obs, scene)
-    else:
-      goal = jnp.zeros((1, height, width, 1), jnp.float32)
-      variables = model.init(init_rng, obs, goal, scene)
+    variables = model.init(init_rng, *models.init_inputs(model, height, width))
     params = variables['params']
     model_state = {k: v for k, v in variables.items() if k != 'params'}
     return params, model_state, state_rng
