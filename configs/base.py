@@ -79,8 +79,8 @@ from __future__ import annotations
 import ml_collections
 
 from data_prep import builders, synthetic
-from goalnet_jax import checkpoints, geometry, heatmaps, layers, models
-from goalnet_jax import config_checks as rule
+from goalnet_jax import geometry, heatmaps, layers, models
+from goalnet_jax import config_rules as rule
 
 STAGES = ('all', 'goalnet', 'bbox')
 LR_SCHEDULES = ('step', 'cosine')
@@ -206,8 +206,8 @@ RULES = {
     'model.activation': rule.OneOf(layers.ACTIVATIONS),
     'model.downsample': rule.OneOf(layers.DOWNSAMPLES),
     'model.final_bias_init': rule.real(),  # a logit: any sign
-    'model.dtype': rule.OneOf(tuple(checkpoints.DTYPES)),
-    'model.kind': rule.OneOf(checkpoints.MODEL_KINDS),
+    'model.dtype': rule.OneOf(tuple(models.DTYPES)),
+    'model.kind': rule.OneOf(models.KINDS),
     'init.trunk_weights': rule.TEXT,  # '': none
     'init.checkpoint': rule.TEXT,  # '': the seeded initialisation
     'train.batch_size': rule.COUNT,

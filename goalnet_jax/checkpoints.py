@@ -46,9 +46,6 @@ BBOX_DIR = 'bbox'
 # TTST threshold of a config written before data.ttst_threshold existed: the authors' JAAD and
 # PIE setting (configs/base.py), which every dataset of this project used when that field came.
 LEGACY_TTST_THRESHOLD = 1e-4
-DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16, 'float16': jnp.float16}
-# config.model.kind: GoalNet, or the authors' deterministic GoalNet-Det (SPEC §4b).
-MODEL_KINDS = ('goalnet', 'det')
 REASON_CHARS = 300  # of a failed restore's message, in the one line of its error
 
 
@@ -57,16 +54,17 @@ class CheckpointError(Exception):
 
 
 def model_kind(config: ml_collections.ConfigDict) -> str:
-  """``config.model.kind``, one of ``MODEL_KINDS``; 'goalnet' in a config saved before the key
+  """``config.model.kind``, one of ``models.KINDS``; 'goalnet' in a config saved before the key
   existed."""
   return config.model.get('kind', 'goalnet')
 
 
 def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
   """The model's field values from ``config.model``: all but ``kind``, dtype given by name."""
+  from goalnet_jax import models
   kwargs = dict(config.model)
   kwargs.pop('kind', None)
-  kwargs['dtype'] = DTYPES[kwargs.get('dtype', 'float32')]
+  kwargs['dtype'] = models.DTYPES[kwargs.get('dtype', 'float32')]
   return kwargs
 
 

@@ -26,6 +26,10 @@ from goalnet_jax.layers import (ACTIVATIONS, DOWNSAMPLES, NORMS, ConvNormAct, ac
                                 resize_bilinear)
 
 SCENES = ('features', 'rgb', 'none')
+# config.model.dtype by name, and config.model.kind: GoalNet, or the authors' deterministic
+# GoalNet-Det (SPEC §4b).
+DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16, 'float16': jnp.float16}
+KINDS = ('goalnet', 'det')
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import pytest
 
 from configs import base
-from goalnet_jax import checkpoints, config_checks, data_source, evaluate, train
+from goalnet_jax import checkpoints, config_checks, config_rules, data_source, evaluate, train
 from tests.conftest import REPO_ROOT
 
 import helpers
@@ -57,13 +57,13 @@ def _with(fields: dict, key: str, value) -> dict:
 
 
 def _wrong_values(rule) -> tuple:
-  if isinstance(rule, config_checks.Number):
+  if isinstance(rule, config_rules.Number):
     return WRONG_NUMBERS
-  if isinstance(rule, config_checks.OneOf):
+  if isinstance(rule, config_rules.OneOf):
     return (WRONG_WORD, 1)
-  if isinstance(rule, config_checks.ListOf):
+  if isinstance(rule, config_rules.ListOf):
     return (0, 'x', [-1, math.nan])
-  return (0, None) if rule.python_type is bool else (0, True)  # config_checks.Kind
+  return (0, None) if rule.python_type is bool else (0, True)  # config_rules.Kind
 
 
 CASES = [(name, key) for name, config in _configs().items()
@@ -114,8 +114,8 @@ def test_values_that_do_not_work_together_name_both_keys(changes, line):
 def test_partial_configs_and_foreign_keys():
   # A checkpoint's config.json of an older version lacks keys: those present are checked.
   assert config_checks.problems({'data': {'scale': 0.25}, 'model': {'norm': 'none'}}) == []
-  assert config_checks.problems({'model': {'kind': 'det'}}) == [
-      "model.kind='det': not a key of this version's configs (configs/base.py)"]
+  assert config_checks.problems({'model': {'sgnet': True}}) == [
+      "model.sgnet=True: not a key of this version's configs (configs/base.py)"]
   with pytest.raises(config_checks.ConfigError, match=r'^w/config.json: data.scale=0: must be'):
     config_checks.check({'data': {'scale': 0}}, 'w/config.json')
   config = base.get_config()

@@ -13,7 +13,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from goalnet_jax import checkpoints, models
+from goalnet_jax import checkpoints, config_checks, models
 from helpers import make_workdir
 
 
@@ -127,5 +127,6 @@ def test_model_kind_builds_goalnet_or_goalnet_det():
     config = ml_collections.ConfigDict({'model': model})
     built = checkpoints.model_from_config(config)
     assert type(built) is expected and built.downsample == 'max' and built.scene == 'none'
-  with pytest.raises(ValueError, match=r"config.model.kind: unknown kind 'sgnet'"):
-    checkpoints.model_from_config(ml_collections.ConfigDict({'model': {'kind': 'sgnet'}}))
+  # Another kind is refused where the config is loaded (configs/base.RULES).
+  assert config_checks.problems({'model': {'kind': 'sgnet'}}) == [
+      "model.kind='sgnet': must be one of 'goalnet', 'det'"]
