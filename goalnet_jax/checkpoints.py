@@ -79,8 +79,10 @@ def model_shapes(config: ml_collections.ConfigDict) -> dict[str, Any]:
   """The variables of the config's model as ``jax.ShapeDtypeStruct``s (traced, not run)."""
   from goalnet_jax import models
   model = model_from_config(config)
-  return jax.eval_shape(
-      lambda: model.init(jax.random.key(0), *models.init_inputs(model, *canvas_size(config))))
+  height, width = canvas_size(config)
+  with_scene = config.model.scene != 'none'
+  return jax.eval_shape(lambda: model.init(
+      jax.random.key(0), *models.init_inputs(model, height, width, with_scene)))
 
 
 def check_shapes(got: Any, want: Any, source: str, wanted_by: str) -> None:

@@ -405,11 +405,12 @@ BBOX_HIDDEN = (BBOX_IN + BBOX_OUT) // 2
 BBOX_LN_EPS = 1e-5
 
 
-def init_inputs(model: GoalNetBase, height: int, width: int) -> tuple[jax.Array | None, ...]:
+def init_inputs(model: nn.Module, height: int, width: int, with_scene: bool
+                ) -> tuple[jax.Array | None, ...]:
   """Zero inputs of ``model.init`` at a (height, width) canvas, batch 1: the observed maps,
-  GoalNet's goal map (GoalNet-Det takes none), and the scene where the model has one."""
+  GoalNet's goal map (GoalNet-Det takes none), and the scene ``with_scene``."""
   maps = lambda channels: jnp.zeros((1, height, width, channels), jnp.float32)
-  scene = maps(3) if model.scene != 'none' else None
+  scene = maps(3) if with_scene else None
   if isinstance(model, GoalNetDet):
     return maps(OBSERVED_STEPS), scene
   return maps(OBSERVED_STEPS), maps(1), scene

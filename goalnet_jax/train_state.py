@@ -227,7 +227,7 @@ def init_fn(model, height: int, width: int, with_scene: bool
 
   def init(rng):
     init_rng, state_rng = jax.random.split(rng)
-    variables = model.init(init_rng, *models.init_inputs(model, height, width))
+    variables = model.init(init_rng, *models.init_inputs(model, height, width, with_scene))
     params = variables['params']
     model_state = {k: v for k, v in variables.items() if k != 'params'}
     return params, model_state, state_rng
