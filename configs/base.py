@@ -178,6 +178,18 @@ def get_config() -> ml_collections.ConfigDict:
   return config
 
 
+def with_det_model(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """``config``'s recipe with GoalNet-Det (SPEC §4b): the max-pool encoder and one decoder, whose
+  one future every validation scores (so no best-of-K score, and best/ by its C_MSE)."""
+  config.unlock()
+  config.model.kind = 'det'
+  config.model.downsample = 'max'
+  config.train.score_every = 0
+  config.train.best_metric = 'cmse'
+  config.lock()
+  return config
+
+
 # What each key may hold, checked once where a config is loaded (goalnet_jax/config_checks.py):
 # a new key needs its line here. rule.STEPS and ranges from 0 say where 0 is legal, and why.
 RULES = {

@@ -8,13 +8,8 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import jaad
+from configs import base, jaad
 
 
 def get_config() -> ml_collections.ConfigDict:
-  config = jaad.get_config()
-  config.unlock()
-  config.model.kind = 'det'
-  config.model.downsample = 'max'
-  config.lock()
-  return config
+  return base.with_det_model(jaad.get_config())

@@ -13,15 +13,8 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import jaad_cpu
+from configs import base, jaad_cpu
 
 
 def get_config() -> ml_collections.ConfigDict:
-  config = jaad_cpu.get_config()
-  config.unlock()
-  config.model.kind = 'det'
-  config.model.downsample = 'max'
-  config.train.score_every = 0
-  config.train.best_metric = 'cmse'
-  config.lock()
-  return config
+  return base.with_det_model(jaad_cpu.get_config())

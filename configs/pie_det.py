@@ -5,13 +5,8 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import pie
+from configs import base, pie
 
 
 def get_config() -> ml_collections.ConfigDict:
-  config = pie.get_config()
-  config.unlock()
-  config.model.kind = 'det'
-  config.model.downsample = 'max'
-  config.lock()
-  return config
+  return base.with_det_model(pie.get_config())
