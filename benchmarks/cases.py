@@ -12,6 +12,8 @@ Modules:
     real training step with ``scene='features'`` on uint8 scene canvases.
   ``cached``: ``full`` from cached trunk output (``goalnet_jax.trunk_cache``): head + trajectory
     module, the same loss and optimizer.
+  ``det``: GoalNet-Det (SPEC §4b) with ``scene='none'``: max-pool encoder + one decoder, its
+    training step and its one-future prediction (no goal sampling: one inference case).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import optax
 from benchmarks import timing
 from configs import base
 from goalnet_jax import checkpoints, config_checks, geometry, heatmaps, losses, metrics, models
-from goalnet_jax import parallel, predict, sampling, steps, train_state, trunk_cache
+from goalnet_jax import inference, parallel, sampling, steps, train_state, trunk_cache
 
 # Canvases 288x480, 96x128, 32x64 (the demo's), 64x96.
 SCALES = {'paper': 0.25, 'reduced': 1 / 16, 'demo': 1 / 34, 'tiny': 0.05}
@@ -37,7 +39,7 @@ NUM_SAMPLES = 20  # K
 # Goals per trajectory-decoder call in inference: all 20 at once needs 17 GiB at 480x288 and
 # batch 8 (XLA's buffer assignment), 4 at a time 3.4 GiB.
 DECODE_CHUNK = 4
-SCENE_MODULES = {'trajectory': 'none', 'full': 'features', 'cached': 'features'}
+SCENE_MODULES = {'trajectory': 'none', 'full': 'features', 'cached': 'features', 'det': 'none'}
 # Fields of config.model for the smallest GoalNet (no ASPP, attention gates or normalisation
 # layers): the quick smoke runs' model, whose steps compile in about half the time.
 SMALLEST_GOALNET = (('aspp', False), ('attention', False), ('norm', 'none'))
@@ -68,6 +70,8 @@ def make_config(module: str, scale: float, batch_size: int, dtype: str,
   """The base (authors') config with real batches, one model and canvas per case;
   ``model_overrides`` replace fields of config.model."""
   config = base.get_config()
+  if module == 'det':
+    base.with_det_model(config)
   config.model.scene = SCENE_MODULES[module]
   override_model(config, model_overrides)
   if config.model.scene == 'features':
@@ -163,16 +167,16 @@ def train_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: i
   return fields
 
 
-def init_variables(model: models.GoalNet, canvas: tuple[int, int]) -> Any:
-  maps = lambda c: _abstract((1, *canvas, c))
-  scene = maps(3) if model.scene != 'none' else None
-  return models.random_variables(model, maps(models.OBSERVED_STEPS), maps(1), scene)
+def init_variables(model: models.GoalNetBase, canvas: tuple[int, int]) -> Any:
+  return models.random_variables(
+      model, *models.init_inputs(model, *canvas, with_scene=model.scene != 'none'))
 
 
 def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iters: int,
                    ttst: bool = True, num_samples: int = NUM_SAMPLES,
                    model_overrides: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
-  """Prediction of ``batch`` tracks, K futures each, through ``predict.predict_fn``.
+  """Prediction of ``batch`` tracks, K futures each, through ``inference.predict_fn``
+  (GoalNet-Det: its one future, whatever ``num_samples`` and ``ttst`` say).
 
   With random weights the goal map is nearly flat, the worst case for TTST's k-means (it runs
   to its iteration limit); ``ttst=False`` (K goals drawn without replacement, no k-means) times
@@ -183,10 +187,12 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   model = checkpoints.model_from_config(config)
   canvas = checkpoints.canvas_size(config)
   variables = init_variables(model, canvas)
+  if inference.is_det(model):
+    num_samples, ttst = 1, False
   bbox_variables = models.random_variables(models.BBoxWH(), _abstract((1, models.BBOX_IN)))
   obs_boxes = jnp.asarray(synthetic_boxes(batch)[:, :models.OBSERVED_STEPS])
   scene = None if model.scene == 'none' else jnp.asarray(synthetic_scene(batch, canvas))
-  fn = functools.partial(predict.predict_fn, model, num_samples=num_samples, ttst=ttst,
+  fn = functools.partial(inference.predict_fn, model, num_samples=num_samples, ttst=ttst,
                          rel_threshold=config.data.ttst_threshold, scale=scale, canvas=canvas,
                          decode_chunk=DECODE_CHUNK)
   keys = jax.random.split(jax.random.key(2), batch)
@@ -206,7 +212,7 @@ def inference_case(module: str, scale_name: str, batch: int, *, dtype: str, iter
   fields['model_overrides'] = dict(model_overrides)
   fields['trajectories_per_s'] = fields.pop('items_per_s')
   fields['num_samples'] = num_samples
-  fields['goals'] = 'ttst' if ttst else 'top-k'
+  fields['goals'] = 'one future' if inference.is_det(model) else 'ttst' if ttst else 'top-k'
   fields['rel_threshold'] = config.data.ttst_threshold
   fields['decode_chunk'] = DECODE_CHUNK
   fields['s_per_trajectory'] = measurement.median_s / batch

@@ -31,7 +31,7 @@ from typing import Any
 import jax
 
 from benchmarks import cases, report, timing
-from goalnet_jax import checkpoints, parallel, predict, steps, train_state
+from goalnet_jax import checkpoints, inference, parallel, steps, train_state
 
 _INSTRUCTION = re.compile(r'\s*(?:ROOT )?%([\w.\-]+) = ')
 _COMPUTATION = re.compile(r'^%?([\w.\-]+) \(.*\{$')
@@ -131,10 +131,10 @@ def build_case(args: argparse.Namespace) -> tuple[Any, tuple[Any, ...], bool]:
   obs_boxes = jax.numpy.asarray(cases.synthetic_boxes(args.batch)[:, :15])
   scene = None if model.scene == 'none' else jax.numpy.asarray(
       cases.synthetic_scene(args.batch, canvas))
-  fn = functools.partial(predict.predict_fn, model, num_samples=cases.NUM_SAMPLES, ttst=True,
+  num_samples = 1 if inference.is_det(model) else cases.NUM_SAMPLES
+  fn = functools.partial(inference.predict_fn, model, num_samples=num_samples, ttst=True,
                          rel_threshold=config.data.ttst_threshold, scale=config.data.scale,
-                         canvas=canvas,
-                         decode_chunk=cases.DECODE_CHUNK)
+                         canvas=canvas, decode_chunk=cases.DECODE_CHUNK)
   keys = jax.random.split(jax.random.key(2), args.batch)
   return jax.jit(fn), (variables, None, obs_boxes, scene, keys), False
 
@@ -157,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(prog='python -m benchmarks.profile',
                                    description=__doc__.split('\n\n')[0])
   parser.add_argument('--case', choices=('train', 'inference'), default='train')
-  parser.add_argument('--module', choices=('trajectory', 'full'), default='trajectory')
+  parser.add_argument('--module', choices=('trajectory', 'full', 'det'), default='trajectory')
   parser.add_argument('--scale', choices=tuple(cases.SCALES), default='paper')
   parser.add_argument('--batch', type=int, default=8)
   parser.add_argument('--dtype', choices=('float32', 'bfloat16'), default='float32')

@@ -119,7 +119,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> dict[str, Any]:
         continue  # inference has no frozen-trunk shortcut: every scene is new
       for scale in p['infer_scales']:
         for batch in p['batches']:
-          for goals in p['goals']:
+          # GoalNet-Det samples no goals: one case.
+          for goals in p['goals'][:1] if module == 'det' else p['goals']:
             entry = cases.inference_case(module, scale, batch, dtype=dtype, ttst=goals == 'ttst',
                                          iters=p['infer_iters'],
                                          model_overrides=p['model_overrides'])

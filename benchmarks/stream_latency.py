@@ -1,7 +1,8 @@
 """Per-frame latency of ``goalnet_jax.stream.StreamingPredictor`` with a trained model.
 
-For each mode (``deterministic``: one future, the soft-argmax goal; ``k20``: 20 futures with
-TTST) and each number of active tracks, a fresh stream is fed walking pedestrians (straight
+For each mode (``deterministic``: GoalNet's one future, the soft-argmax goal decoded through
+its trajectory decoder; ``k20``: GoalNet's 20 futures with TTST; ``det``: GoalNet-Det's one
+future, one U-Net pass, from ``--det-checkpoint``) and each number of active tracks, a fresh stream is fed walking pedestrians (straight
 lines across a 1920x1080 frame at 30 fps) frame by frame. The frames before the tracks cover
 the 15 observed steps are not timed, nor is the first predicting frame (it compiles the padded
 batch size: reported as ``first_frame_s``); then ``frames`` frames are timed, each a whole
@@ -11,7 +12,8 @@ their ratios are comparable; how busy the machine was (the load average, and the
 other processes kept busy, from /proc/stat) is recorded with them::
 
   python -m benchmarks.stream_latency [--checkpoint checkpoints/jaad_trajectory_only] \\
-      [--tracks 1,8,32] [--modes deterministic,k20] [--frames 5] [--out DIR]
+      [--det-checkpoint checkpoints/jaad_det] [--tracks 1,8,32] \\
+      [--modes deterministic,k20,det] [--frames 5] [--out DIR]
 
 Results: ``DIR/results.json`` and ``DIR/results.md`` (default benchmarks/results/stream_latency).
 """
@@ -35,8 +37,12 @@ from benchmarks import report
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_CHECKPOINT = ROOT / 'checkpoints' / 'jaad_trajectory_only'
+DEFAULT_DET_CHECKPOINT = ROOT / 'checkpoints' / 'jaad_det'
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / 'results' / 'stream_latency'
-MODES = {'deterministic': {'deterministic': True}, 'k20': {'num_samples': 20}}
+# mode -> (whose checkpoint: GoalNet's or GoalNet-Det's, StreamingPredictor options)
+MODES = {'deterministic': ('goalnet', {'deterministic': True}),
+         'k20': ('goalnet', {'num_samples': 20}),
+         'det': ('det', {})}
 
 
 def walking_boxes(count: int, frame: int) -> dict[int, tuple[float, ...]]:
@@ -61,7 +67,7 @@ def _busy_jiffies() -> int | None:
 def time_case(predictor, mode: str, count: int, frames: int) -> dict[str, Any]:
   """One stream of ``count`` tracks: the first predicting frame, then ``frames`` timed."""
   from goalnet_jax import stream, tracks
-  s = stream.StreamingPredictor(predictor, **MODES[mode])
+  s = stream.StreamingPredictor(predictor, **MODES[mode][1])
   wall, cpu = [], []
   for frame in range(tracks.OBSERVED_STEPS + frames):
     start, start_cpu = time.perf_counter(), time.process_time()
@@ -80,19 +86,21 @@ def time_case(predictor, mode: str, count: int, frames: int) -> dict[str, Any]:
 
 
 def run(checkpoint: str | pathlib.Path = DEFAULT_CHECKPOINT, *,
+        det_checkpoint: str | pathlib.Path = DEFAULT_DET_CHECKPOINT,
         track_counts: Sequence[int] = (1, 8, 32),
         modes: Sequence[str] = ('deterministic', 'k20'), frames: int = 5) -> dict[str, Any]:
   """Times every (mode, track count) case in this process; returns the results as a dict."""
   import jax
   import tqdm
-  from goalnet_jax import predict
+  from goalnet_jax import predictor as predictors
   unknown = sorted(set(modes) - set(MODES))
   if unknown:
     raise ValueError(f'modes: unknown {unknown} (known: {", ".join(MODES)})')
-  predictor = predict.Predictor(checkpoint)
+  paths = {'goalnet': checkpoint, 'det': det_checkpoint}
+  loaded = {kind: predictors.Predictor(paths[kind]) for kind in {MODES[m][0] for m in modes}}
   load_before, busy_before = os.getloadavg(), _busy_jiffies()
   start, start_cpu = time.perf_counter(), time.process_time()
-  cases = [time_case(predictor, mode, count, frames)
+  cases = [time_case(loaded[MODES[mode][0]], mode, count, frames)
            for mode, count in tqdm.tqdm([(m, n) for m in modes for n in track_counts],
                                         desc='stream latency', unit='case')]
   wall, own_cpu = time.perf_counter() - start, time.process_time() - start_cpu
@@ -105,6 +113,7 @@ def run(checkpoint: str | pathlib.Path = DEFAULT_CHECKPOINT, *,
       'date': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
       'command': 'python -m benchmarks.stream_latency ' + shlex.join(sys.argv[1:]),
       'checkpoint': str(checkpoint), 'device': str(jax.devices()[0]),
+      'det_checkpoint': str(det_checkpoint) if 'det' in loaded else None,
       'cpu_count': os.cpu_count(), 'machine': platform.machine(),
       'jax_version': jax.__version__, 'frames_timed': frames,
       'load_average_before': list(load_before), 'load_average_after': list(os.getloadavg()),
@@ -143,7 +152,10 @@ def _ints(text: str) -> tuple[int, ...]:
 def main(argv: Sequence[str] | None = None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument('--checkpoint', default=str(DEFAULT_CHECKPOINT))
+  parser.add_argument('--checkpoint', default=str(DEFAULT_CHECKPOINT),
+                      help="GoalNet's, for the deterministic and k20 modes")
+  parser.add_argument('--det-checkpoint', default=str(DEFAULT_DET_CHECKPOINT),
+                      help="GoalNet-Det's, for the det mode")
   parser.add_argument('--tracks', type=_ints, default=(1, 8, 32), help='active track counts')
   parser.add_argument('--modes', default='deterministic,k20',
                       help=f'comma-separated, of {", ".join(MODES)}')
@@ -154,8 +166,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print('error: --frames must be >= 1', file=sys.stderr)
     return 2
   try:
-    result = run(args.checkpoint, track_counts=args.tracks, modes=args.modes.split(','),
-                 frames=args.frames)
+    result = run(args.checkpoint, det_checkpoint=args.det_checkpoint, track_counts=args.tracks,
+                 modes=args.modes.split(','), frames=args.frames)
   except ValueError as e:
     print(f'error: {e}', file=sys.stderr)
     return 2

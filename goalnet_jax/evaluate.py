@@ -1,4 +1,4 @@
-"""Scores a trained GoalNet (or the constant-velocity baseline) with the paper's Table 2 metrics.
+"""Scores a trained GoalNet or GoalNet-Det (or constant velocity) with the paper's Table 2 metrics.
 
 Command line::
 
@@ -8,6 +8,8 @@ Command line::
       [--max-windows N | --subset N] [--output PREFIX]
   # One future per window, read out of the goal map by --readout (goalnet_jax.readouts):
   python -m goalnet_jax.evaluate --checkpoint workdir/jaad --num-samples 1 [--readout NAME]
+  # GoalNet-Det's one future (SPEC §4b; its K is 1, it has no readout and no KDE-NLL):
+  python -m goalnet_jax.evaluate --checkpoint checkpoints/jaad_det
   # The constant-velocity baseline straight from the annotations (no checkpoint, no records):
   python -m goalnet_jax.evaluate --baseline cv --dataset jaad --data-root data/JAAD --split test
   # A split too slow for one sitting, in blocks scored apart (any machine, any day), then added up:
@@ -71,133 +73,16 @@ import sys
 from typing import Any, Callable, Iterable, Sequence
 
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import tqdm
 
-from goalnet_jax import baselines, config_checks, data_source, metrics, readouts, sampling
-from goalnet_jax import windows
-from goalnet_jax.windows import OBSERVED_STEPS, Batch, split_windows
+from goalnet_jax import config_checks, data_source, inference, readouts, scoring, windows
+from goalnet_jax.scoring import EvaluationError
+from goalnet_jax.windows import Batch, split_windows
 
 COLUMNS = (('mse_15', 'MSE 0.5s'), ('mse_30', 'MSE 1.0s'), ('mse_45', 'MSE 1.5s'),
            ('cmse', 'C_MSE'), ('cfmse', 'CF_MSE'), ('kde_nll', 'NLL'))
-PredictBatch = Callable[[Batch, int, bool, int], np.ndarray]
-TOP1 = 'top1_'  # prefix of the metrics of the most probable future alone
-
-
-class EvaluationError(Exception):
-  """Evaluation cannot run; the message is one line naming the flag, file or field."""
-
-
-# --- Accumulation --------------------------------------------------------------------------
-
-
-@jax.jit
-def _trajectory_sums(pred_bbox: jax.Array, gt_bbox: jax.Array, mask: jax.Array):
-  return metrics.masked_sums(metrics.trajectory_metrics_per_sample(pred_bbox, gt_bbox), mask)
-
-
-@jax.jit
-def _nll_sum_jit(pred_bbox: jax.Array, gt_bbox: jax.Array, mask: jax.Array):
-  return metrics.masked_sums({'kde_nll': metrics.kde_nll_per_sample(pred_bbox, gt_bbox)}, mask)
-
-
-def _nll_sum(pred_bbox: np.ndarray, gt_bbox: np.ndarray, mask: np.ndarray):
-  """KDE-NLL sum in float64: box samples a few pixels apart around coordinates of ~1000
-  (x1 and x2 moving together) give covariances that float32 Cholesky cannot factor."""
-  with jax.enable_x64(True):
-    sums = _nll_sum_jit(jnp.asarray(pred_bbox, jnp.float64), jnp.asarray(gt_bbox, jnp.float64),
-                        jnp.asarray(mask))
-    return {k: float(v) for k, v in sums.items()}
-
-
-def evaluate_batches(batches: Iterable[Batch], predict_batch: PredictBatch, *,
-                     num_samples: int, ttst: bool = True, nll_samples: int = 0,
-                     ranked: bool = False, total: int | None = None, leave: bool = True
-                     ) -> dict[str, float]:
-  """Table 2 metrics over batches.
-
-  Args:
-    batches: dicts with ``boxes`` (B, 60, 4) original pixels, ``mask`` (B,) bool and ``index``
-      (B,) record indices (fixed B, padding masked out).
-    predict_batch: ``(batch, num_samples, ttst, salt) -> (B, K, 45, 4)`` predicted boxes;
-      ``salt`` separates the random streams of the best-of-K and the NLL draws.
-    num_samples: K of the best-of-K metrics.
-    ttst: passed to ``predict_batch`` for the best-of-K draws.
-    nll_samples: futures per window for the KDE-NLL (0: no NLL).
-    ranked: ``predict_batch`` gives the K futures most probable first; with K > 1 the
-      metrics of the first alone (the top-1 future) come too, as ``top1_<metric>``.
-    total: number of batches, for the progress bar.
-    leave: keep the progress bar on screen when done.
-
-  Returns:
-    Means over the valid windows of ``metrics.TRAJECTORY_METRICS`` (+ ``kde_nll``, + the
-    ``top1_`` ones) and ``num_windows``.
-  """
-  sums: dict[str, float] = {}
-  count = 0
-  for batch in tqdm.tqdm(batches, total=total, desc='evaluate', unit='batch',
-                         dynamic_ncols=True, leave=leave):
-    mask = np.asarray(batch['mask'], bool)
-    gt = np.asarray(batch['boxes'][:, OBSERVED_STEPS:])
-    pred = jnp.asarray(predict_batch(batch, num_samples, ttst, 0))
-    gt32 = jnp.asarray(gt, jnp.float32)
-    parts = [_trajectory_sums(pred, gt32, mask)]
-    if ranked and num_samples > 1:
-      parts.append({f'{TOP1}{key}': value
-                    for key, value in _trajectory_sums(pred[:, :1], gt32, mask).items()})
-    if nll_samples:
-      parts.append(_nll_sum(np.asarray(predict_batch(batch, nll_samples, False, 1)), gt, mask))
-    for part in parts:
-      for key, value in part.items():
-        # Python floats (double) accumulate: no float32 drift over thousands of windows.
-        sums[key] = sums.get(key, 0.0) + float(value)
-    count += int(mask.sum())
-  if count == 0:
-    raise EvaluationError('no windows to evaluate')
-  result = {key: value / count for key, value in sums.items()}
-  result['num_windows'] = count
-  return result
-
-
-# --- Predictors ----------------------------------------------------------------------------
-
-
-def constant_velocity_batch(batch: Batch, num_samples: int, ttst: bool, salt: int
-                            ) -> np.ndarray:
-  """(B, 1, 45, 4): the deterministic constant-velocity prediction (K = 1)."""
-  del num_samples, ttst, salt
-  obs = jnp.asarray(batch['boxes'][:, :OBSERVED_STEPS], jnp.float32)
-  return baselines.constant_velocity(obs)[:, None]
-
-
-def predictions_batch_fn(boxes: np.ndarray) -> PredictBatch:
-  """``PredictBatch`` reading (N, K, 45, 4) predicted boxes by the batches' ``index``, which
-  must be rows of ``boxes`` (the same K futures for every draw)."""
-
-  def predict_batch(batch: Batch, num_samples: int, ttst: bool, salt: int) -> np.ndarray:
-    del num_samples, ttst, salt
-    return boxes[np.maximum(batch['index'], 0)]  # padding (index -1) is masked out
-
-  return predict_batch
-
-
-def model_batch_fn(predictor, seed: int, decode_chunk: int = 20) -> PredictBatch:
-  """``PredictBatch`` of a ``predict.Predictor`` with ``sampling.window_seeds`` (salt 0: the
-  best-of-K draws, as ``predict --split`` draws them; 1: the NLL draws). Draws of more than ``decode_chunk`` futures are decoded
-  ``gcd(K, decode_chunk)`` goals per call (``predict.decode_chunk_of``).
-  """
-  def predict_batch(batch: Batch, num_samples: int, ttst: bool, salt: int) -> np.ndarray:
-    seeds = sampling.window_seeds(seed, batch['index'], salt)
-    scenes = batch.get('scene') if predictor.uses_scene else None
-    if predictor.uses_scene and scenes is None:
-      raise EvaluationError('the model uses the scene but the batches have none '
-                            '(records built without clips?)')
-    return predictor(batch['boxes'][:, :OBSERVED_STEPS], scenes, seeds=seeds,
-                     num_samples=num_samples, ttst=ttst, decode_chunk=decode_chunk)['boxes']
-
-  return predict_batch
 
 
 # --- Output --------------------------------------------------------------------------------
@@ -220,7 +105,8 @@ def markdown_table(name: str, result: dict[str, float]) -> str:
   header = '| method | ' + ' | '.join(title for _, title in COLUMNS) + ' |'
   rule = '|---|' + '---:|' * len(COLUMNS)
   rows = [format_row(name, result)]
-  top1 = {key[len(TOP1):]: value for key, value in result.items() if key.startswith(TOP1)}
+  top1 = {key[len(scoring.TOP1):]: value for key, value in result.items()
+          if key.startswith(scoring.TOP1)}
   if top1:
     rows.append(format_row(f'{name}, top-1 (the most probable future)', top1))
   return '\n'.join([header, rule, *rows]) + '\n'
@@ -269,8 +155,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   parser.add_argument('--data-dir', help='override config.data.data_dir (TFDS records)')
   parser.add_argument('--data-root', help='parse these annotations instead of reading records '
                       '(baseline or trajectory-only models)')
-  parser.add_argument('--num-samples', type=int, default=20,
-                      help='K of best-of-K (1: the one future of --readout)')
+  parser.add_argument('--num-samples', type=int,
+                      help=f'K of best-of-K (default {inference.DEFAULT_NUM_SAMPLES}; 1: the one '
+                      'future of --readout; a GoalNet-Det checkpoint predicts one future)')
   parser.add_argument('--readout', choices=readouts.READOUTS, default=readouts.DEFAULT,
                       help='with --num-samples 1: how the one future is read out of the goal '
                       f'map (goalnet_jax.readouts; default {readouts.DEFAULT})')
@@ -379,11 +266,10 @@ def score_predictions(args: argparse.Namespace, config: ml_collections.ConfigDic
   # The KDE-NLL is fitted to all K futures of the file, when there are enough of them.
   nll_samples = num_samples if args.nll_samples and num_samples >= args.nll_samples else 0
   positions = np.arange(len(records))  # batch 'index' = row of the file
-  result = evaluate_batches(windows.window_batches(split.boxes[records], args.batch_size,
-                                                   positions),
-                            predictions_batch_fn(predictions.boxes), num_samples=num_samples,
-                            nll_samples=nll_samples,
-                            total=math.ceil(len(records) / args.batch_size))
+  result = scoring.evaluate_batches(
+      windows.window_batches(split.boxes[records], args.batch_size, positions),
+      scoring.predictions_batch_fn(predictions.boxes), num_samples=num_samples,
+      nll_samples=nll_samples, total=math.ceil(len(records) / args.batch_size))
   settings = {'dataset': name, 'split': args.split, 'predictions': str(path),
               'num_samples': num_samples, 'nll_samples': nll_samples,
               'source': str(args.data_root or data_dir or 'synthetic generator'),
@@ -398,7 +284,7 @@ def score_predictions(args: argparse.Namespace, config: ml_collections.ConfigDic
 
 def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
   """Evaluates as the flags say; returns (method name, metrics, output prefix)."""
-  from goalnet_jax import predict
+  from goalnet_jax import predictor as predictors
   sources = (args.checkpoint, args.baseline, args.predictions, args.merge)
   if sum(flag is not None for flag in sources) != 1:
     raise EvaluationError('pass exactly one of --checkpoint, --baseline, --predictions and '
@@ -418,10 +304,10 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
     if not args.readout_temperature > 0:
       raise EvaluationError(f'--readout-temperature must be positive, got '
                             f'{args.readout_temperature:g}')
-    predictor = predict.Predictor(args.checkpoint, num_samples=args.num_samples,
-                                  ttst=not args.no_ttst, seed=args.seed,
-                                  ttst_threshold=args.ttst_threshold, readout=args.readout,
-                                  temperature=args.readout_temperature)
+    predictor = predictors.Predictor(args.checkpoint, num_samples=args.num_samples,
+                                     ttst=not args.no_ttst, seed=args.seed,
+                                     ttst_threshold=args.ttst_threshold, readout=args.readout,
+                                     temperature=args.readout_temperature)
     config = config or predictor.config
   name = args.dataset or (config.data.name if config else None)
   if name is None:
@@ -443,10 +329,10 @@ def run(args: argparse.Namespace) -> tuple[str, dict[str, Any], pathlib.Path]:
       raise EvaluationError(f'--shard {args.shard}: block {shard[0]} of '
                             f'{settings["selected_windows"]} windows in {shard[1]} is empty')
     prefix = f'{prefix}_shard{shard[0]}of{shard[1]}'
-  result = evaluate_batches(batches_of(records), predict_batch, num_samples=num_samples,
-                            ttst=not args.no_ttst, nll_samples=nll_samples,
-                            ranked=predictor is not None,
-                            total=math.ceil(len(records) / args.batch_size))
+  result = scoring.evaluate_batches(batches_of(records), predict_batch, num_samples=num_samples,
+                                    ttst=not args.no_ttst, nll_samples=nll_samples,
+                                    ranked=predictor is not None,
+                                    total=math.ceil(len(records) / args.batch_size))
   write_results(prefix, method, result, settings)
   return method, result, pathlib.Path(prefix)
 
@@ -455,7 +341,7 @@ def check_scoring_flags(args: argparse.Namespace) -> None:
   """The sizes, thresholds and selections of a scoring run are ones it can use."""
   from goalnet_jax import predict
   for flag in ('num_samples', 'batch_size'):
-    if getattr(args, flag) < 1:
+    if getattr(args, flag) is not None and getattr(args, flag) < 1:
       raise EvaluationError(f'--{flag.replace("_", "-")} must be positive')
   if args.nll_samples < 0 or 0 < args.nll_samples < 5:
     raise EvaluationError('--nll-samples must be 0 (skip) or at least 5 (a 4-D KDE)')
@@ -468,29 +354,39 @@ def check_scoring_flags(args: argparse.Namespace) -> None:
 def scored_method(args: argparse.Namespace, predictor, settings: dict[str, Any]
                   ) -> tuple[str, Callable, int, int, str]:
   """(name, batch prediction, K, NLL samples, default output prefix) of the method scored:
-  ``predictor`` (GoalNet), or constant velocity when it is None; its settings go into
+  ``predictor`` (GoalNet or GoalNet-Det), or constant velocity when it is None; its settings go
+  into
   ``settings``."""
   if predictor is None:
-    return ('Constant velocity', constant_velocity_batch, 1, 0,
+    return ('Constant velocity', scoring.constant_velocity_batch, 1, 0,
             args.output or f'results/eval_cv_{args.split}')
   nll_samples = args.nll_samples
-  if nll_samples and predictor.bbox_variables is None:
+  if nll_samples and predictor.is_det:
+    tqdm.tqdm.write(f'{predictor.name} predicts one future: the KDE-NLL (a density over '
+                    f'{nll_samples} drawn futures) is skipped')
+    nll_samples = 0
+  elif nll_samples and predictor.bbox_variables is None:
     tqdm.tqdm.write('no bbox module in the checkpoint: the KDE-NLL is skipped (constant box '
                     'sizes make the 4-D KDE degenerate)')
     nll_samples = 0
-  settings.update(checkpoint=str(args.checkpoint), num_samples=args.num_samples,
+  settings.update(checkpoint=str(args.checkpoint), num_samples=predictor.num_samples,
                   ttst=predictor.ttst, ttst_threshold=predictor.rel_threshold,
                   nll_samples=nll_samples, seed=args.seed, scale=predictor.scale)
-  method = f'GoalNet ({predictor.model.scene}, {"TTST" if predictor.ttst else "no TTST"})'
-  if args.num_samples == 1:
-    method = f'GoalNet ({predictor.model.scene}, one future: {readout_name(args)})'
+  scene = predictor.model.scene
+  if predictor.is_det:
+    settings.update(model='det')
+    method = f'{predictor.name} ({scene}, one future)'
+  elif predictor.num_samples == 1:
+    method = f'GoalNet ({scene}, one future: {readout_name(args)})'
     settings.update(readout=args.readout)
     if args.readout == 'tempered':
       settings.update(readout_temperature=args.readout_temperature)
+  else:
+    method = f'GoalNet ({scene}, {"TTST" if predictor.ttst else "no TTST"})'
   prefix = args.output or (f'results/eval_{pathlib.Path(args.checkpoint).resolve().name}_'
                            f'{args.split}')
-  return (method, model_batch_fn(predictor, args.seed, args.decode_chunk), args.num_samples,
-          nll_samples, prefix)
+  return (method, scoring.model_batch_fn(predictor, args.seed, args.decode_chunk),
+          predictor.num_samples, nll_samples, prefix)
 
 
 def split_source(args: argparse.Namespace, name: str, config, predictor,
@@ -536,8 +432,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = parse_args(argv)
   try:
     method, result, prefix = run(args)
-  except (EvaluationError, config_checks.ConfigError, windows.SplitError,
-          checkpoints.CheckpointError, data_common.DatasetError) as e:
+  except (EvaluationError, inference.ModelKindError, config_checks.ConfigError,
+          windows.SplitError, checkpoints.CheckpointError, data_common.DatasetError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
   print(markdown_table(method, result), end='')

@@ -19,7 +19,7 @@ Files exported before the futures were ranked return no ``probabilities``; their
 in sampling order (``goals[:, 0]`` the soft-argmax goal under TTST).
 
 A model with the scene module (``uses_scene`` in the metadata) also takes the RGB frame at each
-track's last observed step, on the padded canvas (``predict.scene_canvas`` of the frame)::
+track's last observed step, on the padded canvas (``predictor.scene_canvas`` of the frame)::
 
   out = predictor(obs_boxes, seeds, scenes=scenes)  # scenes (N, H, W, 3) uint8, (H, W) = canvas
 
@@ -34,6 +34,8 @@ followed by the bytes of ``jax.export.Exported.serialize()``. The metadata::
 
   format          "goalnet-jax-exported"
   format_version  1
+  model           "goalnet", or "det" for GoalNet-Det (one future, K = 1, nothing drawn: the
+                  seeds do not change it); files written before this field are GoalNet's
   num_samples     K
   ttst            whether goals come from the test-time sampling trick (else top-k sampling)
   ttst_threshold  TTST's threshold relative to the goal map's maximum (the dataset setting);
@@ -79,7 +81,8 @@ METADATA_FIELDS = {'format': str, 'format_version': int, 'num_samples': int, 'tt
                    'platforms': list, 'dataset': str, 'jax_version': str}
 # name -> (type, value in files written before the field existed)
 OPTIONAL_METADATA_FIELDS = {'ttst_threshold': (float, 2e-3), 'uses_scene': (bool, False),
-                            'readout': (str, 'soft_argmax')}
+                            'readout': (str, 'soft_argmax'), 'model': (str, 'goalnet')}
+MODELS = ('goalnet', 'det')  # models.KINDS, which this module does not import
 
 
 class ExportedFileError(Exception):
@@ -122,6 +125,9 @@ def _check_metadata(metadata: Any, path: pathlib.Path) -> dict[str, Any]:
     if not _has_type(value, kind):
       raise ExportedFileError(f'{path}: metadata {name}: expected {kind.__name__}, got '
                               f'{json.dumps(value)}')
+  if metadata['model'] not in MODELS:
+    raise ExportedFileError(f'{path}: metadata model: expected one of {list(MODELS)}, got '
+                            f'{json.dumps(metadata["model"])}')
   for name in ('image_size', 'canvas'):
     value = metadata[name]
     if len(value) != 2 or not all(_has_type(v, int) and v > 0 for v in value):
@@ -174,6 +180,7 @@ class ExportedPredictor:
   Attributes:
     metadata: the file's metadata (see the module docstring).
     exported: the ``jax.export.Exported``, to call inside one's own ``jax.jit``.
+    is_det: a GoalNet-Det (one future; the seeds draw nothing).
     num_samples: K. ttst: goal sampling by TTST. rel_threshold: TTST's threshold.
     scale: resize factor s. uses_scene: whether calls take scenes.
     image_size: (height, width) of the training frames. canvas: (H, W) heatmap canvas.
@@ -185,6 +192,7 @@ class ExportedPredictor:
                device: jax.Device | None):
     self.metadata = metadata
     self.exported = exported
+    self.is_det = metadata['model'] == 'det'
     self.num_samples = int(metadata['num_samples'])
     self.ttst = bool(metadata['ttst'])
     self.rel_threshold = float(metadata['ttst_threshold'])
@@ -204,7 +212,7 @@ class ExportedPredictor:
       obs_boxes: (N, 15, 4) observed boxes ``[x1, y1, x2, y2]``, original pixels.
       seeds: (N,) integers in [0, 2**32), one per track.
       scenes: with ``uses_scene`` (else None): (N, H, W, 3) uint8 RGB frames at the last
-        observed step, resized and zero-padded onto the (H, W) canvas (``predict.scene_canvas``).
+        observed step, resized and zero-padded onto the (H, W) canvas (``predictor.scene_canvas``).
 
     Returns:
       ``goals`` (N, K, 2), ``centers`` (N, K, 45, 2), ``boxes`` (N, K, 45, 4), float32

@@ -16,7 +16,7 @@ futures (``sampling.goal_probabilities``, most probable first):
                  the goal is the weighted mean goal).
 ``mean_goal``    the future decoded towards the probability-weighted mean of the K goals.
 
-Goals are (x, y) = (column, row) heatmap pixels. ``predict.predict_fn(num_samples=1,
+Goals are (x, y) = (column, row) heatmap pixels. ``inference.predict_fn(num_samples=1,
 readout=...)`` turns a readout into a future. ``DEFAULT`` is the one measured best on 300 seeded
 JAAD validation windows (docs/results.md, "One future, and the ranked futures"): the
 soft-argmax goal, 0.1-0.6% below the weighted mean of the futures, their mean goal and the map

@@ -25,8 +25,10 @@
   ``sampling.prediction_seeds(seed, [i], [f])`` (``numpy.random.SeedSequence([seed, i, f])``),
   so its futures do not depend on the other tracks or on when the stream started; ``Predictor`` gives the same futures for the same 15 boxes and
   seed.
-* ``deterministic=True``: one future per track (``readouts.DEFAULT``'s, the soft-argmax goal),
-  the low-latency mode. ``predict_every=n``: predict only at frames divisible by n (boxes are
+* ``deterministic=True``: one future per track (``readouts.DEFAULT``'s, the soft-argmax goal
+  decoded through GoalNet's trajectory decoder). A GoalNet-Det checkpoint
+  (``checkpoints/jaad_det``) always gives one future, from one U-Net pass per track: the
+  low-latency mode. ``predict_every=n``: predict only at frames divisible by n (boxes are
   still taken at every frame).
 
 Command line (one JSON line per frame: ``{"frame", "predictions": [{"id", "frames",
@@ -115,13 +117,13 @@ class _Track:
 def _load(model: Any, num_samples: int | None, deterministic: bool):
   """(predictor, per-call options) of a checkpoint folder, an exported file or a loaded
   ``Predictor`` / ``ExportedPredictor``."""
-  from goalnet_jax import predict
+  from goalnet_jax import inference, predictor
   if isinstance(model, (str, pathlib.Path)):
     path = pathlib.Path(model)
     if not path.exists():
       raise StreamError(f'{path}: no such checkpoint folder or exported file')
-    model = predict.ExportedPredictor(path) if path.is_file() else predict.Predictor(path)
-  if isinstance(model, predict.ExportedPredictor):
+    model = predictor.ExportedPredictor(path) if path.is_file() else predictor.Predictor(path)
+  if isinstance(model, predictor.ExportedPredictor):
     if deterministic and model.num_samples != 1:
       raise StreamError(f'deterministic: the exported predictor draws {model.num_samples} '
                         'futures (export one with --num-samples 1)')
@@ -132,6 +134,13 @@ def _load(model: Any, num_samples: int | None, deterministic: bool):
   if model.uses_scene:
     raise StreamError(f'this model uses the scene (scene={model.model.scene!r}); the stream '
                       'takes trajectory-only models')
+  if model.is_det:
+    # One U-Net pass per track: deterministic whether asked or not.
+    try:
+      inference.num_samples_of(model.model, num_samples, where=model.checkpoint)
+    except inference.ModelKindError as e:
+      raise StreamError(str(e)) from None
+    return model, {'num_samples': 1}
   if deterministic:
     if num_samples not in (None, 1):
       raise StreamError(f'num_samples {num_samples}: deterministic mode draws one future')
@@ -159,7 +168,7 @@ class StreamingPredictor:
   """Futures of every tracked pedestrian, fed one frame at a time (see the module docstring).
 
   Attributes:
-    predictor: the ``predict.Predictor`` or ``predict.ExportedPredictor`` it calls.
+    predictor: the ``predictor.Predictor`` or ``predictor.ExportedPredictor`` it calls.
     num_samples: K futures per track.
     fps, image_size: the source's frame rate and (height, width).
   """
@@ -236,7 +245,7 @@ class StreamingPredictor:
       del track.frames[0], track.boxes[0]
 
   def _predict(self, frame: int, ready: list[int]) -> dict[int, Future]:
-    from goalnet_jax import predict, sampling
+    from goalnet_jax import inference, sampling
     length = max(len(self._tracks[i].frames) for i in ready)
     # Short histories are padded in front with their first box (see tracks.interpolate).
     pad = lambda values: [values[0]] * (length - len(values)) + values
@@ -245,7 +254,7 @@ class StreamingPredictor:
     obs = tracks.observed_window(frames, boxes.astype(np.float32), np.full(len(ready), frame),
                                  self.fps)
     obs = tracks.to_model_frame(obs, self.image_size, self.model_size)
-    inside = ~predict.tracks_outside_image(obs, self.model_size)
+    inside = ~inference.tracks_outside_image(obs, self.model_size)
     ready, obs = [i for i, ok in zip(ready, inside) if ok], obs[inside]
     if not ready:
       return {}
@@ -425,7 +434,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  from goalnet_jax import checkpoints, predict
+  from goalnet_jax import checkpoints, predict, predictor
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
   predict.add_model_arguments(parser)
@@ -444,7 +453,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                       help=f'K futures per track (default {DEFAULT_NUM_SAMPLES}, with TTST)')
   parser.add_argument('--deterministic', action='store_true',
                       help='one future per track (the goal-map readout of predict '
-                      '--num-samples 1): lowest latency')
+                      '--num-samples 1); a GoalNet-Det checkpoint (checkpoints/jaad_det) always '
+                      'gives one, from one U-Net pass: the lowest latency')
   parser.add_argument('--seed', type=int, default=0,
                       help='track i at frame f gets the seed '
                       'sampling.prediction_seeds(SEED, [i], [f])')
@@ -461,7 +471,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.predictions = str(pathlib.Path(args.tracks).with_suffix('.predictions.jsonl'))
   try:
     count = run(args)
-  except (StreamError, tracks.MotFormatError, predict.PredictInputError,
+  except (StreamError, tracks.MotFormatError, predictor.PredictInputError,
           checkpoints.CheckpointError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2

@@ -22,11 +22,11 @@ from tqdm import tqdm
 
 from goalnet_jax import checkpoints
 from goalnet_jax import data_source
-from goalnet_jax import evaluate
+from goalnet_jax import inference
 from goalnet_jax import input_pipeline
 from goalnet_jax import parallel
-from goalnet_jax import predict
 from goalnet_jax import sampling
+from goalnet_jax import scoring
 from goalnet_jax import steps
 from goalnet_jax import windows
 from goalnet_jax.training_common import TrainingError
@@ -96,17 +96,17 @@ def score(variables: dict[str, Any], model, config: ml_collections.ConfigDict,
     scene = jnp.asarray(batch['scene']) if config.model.scene != 'none' else None
     keys = sampling.seed_keys(sampling.window_seeds(0, batch['index'], salt))
     observed = jnp.asarray(batch['boxes'][:, :windows.OBSERVED_STEPS])
-    return predict.predict_fn(model, variables, None, observed, scene, keys,
-                              num_samples=num_samples, ttst=ttst,
-                              rel_threshold=config.data.ttst_threshold,
-                              scale=config.data.scale, canvas=canvas,
-                              decode_chunk=math.gcd(num_samples,
-                                                    config.train.score_decode_chunk))['boxes']
+    return inference.predict_fn(model, variables, None, observed, scene, keys,
+                                num_samples=num_samples, ttst=ttst,
+                                rel_threshold=config.data.ttst_threshold,
+                                scale=config.data.scale, canvas=canvas,
+                                decode_chunk=math.gcd(num_samples,
+                                                      config.train.score_decode_chunk))['boxes']
 
-  result = evaluate.evaluate_batches(batches, predict_batch,
-                                     num_samples=config.train.score_samples, ttst=True,
-                                     total=len(batches), leave=False)
-  baseline = evaluate.evaluate_batches(batches, evaluate.constant_velocity_batch,
-                                       num_samples=1, total=len(batches), leave=False)
+  result = scoring.evaluate_batches(batches, predict_batch,
+                                    num_samples=config.train.score_samples, ttst=True,
+                                    total=len(batches), leave=False)
+  baseline = scoring.evaluate_batches(batches, scoring.constant_velocity_batch,
+                                      num_samples=1, total=len(batches), leave=False)
   return {'score_cmse': result['cmse'], 'score_cfmse': result['cfmse'],
           'score_cv_cmse': baseline['cmse'], 'score_cv_cfmse': baseline['cfmse']}

@@ -318,18 +318,19 @@ def _windows_with_scenes(predictor, name: str, split: str, data_dir: str, wanted
 def from_checkpoint(checkpoint: str, windows: Sequence[int], out_dir: str | pathlib.Path, *,
                     split: str = 'test', dataset: str | None = None,
                     data_root: str | None = None, data_dir: str | None = None,
-                    num_samples: int = 20, ttst: bool = True,
+                    num_samples: int | None = None, ttst: bool = True,
                     ttst_threshold: float | None = None, seed: int = 0,
                     goal_heatmap: bool = False) -> list[pathlib.Path]:
   """Predicts and draws the given windows (record indices) of a split (with the step-45 goal
-  heatmap under the tracks when ``goal_heatmap``). Window r is sampled with the seed
+  heatmap under the tracks when ``goal_heatmap``), K = ``num_samples`` futures (None: the model
+  kind's, 20 for GoalNet, 1 for GoalNet-Det). Window r is sampled with the seed
   ``sampling.window_seeds(seed, [r])`` of its best-of-K draws in ``evaluate``; TTST's
   threshold is ``ttst_threshold`` (None: the model's dataset setting)."""
-  from goalnet_jax import predict, sampling
+  from goalnet_jax import predict, predictor as predictors, sampling
   from goalnet_jax.windows import annotation_windows
   predict.check_ttst_threshold(ttst_threshold, VisualizeError)
-  predictor = predict.Predictor(checkpoint, num_samples=num_samples, ttst=ttst, seed=seed,
-                                ttst_threshold=ttst_threshold)
+  predictor = predictors.Predictor(checkpoint, num_samples=num_samples, ttst=ttst, seed=seed,
+                                   ttst_threshold=ttst_threshold)
   name = dataset or predictor.config.data.name
   height, width = predictor.image_size
   if data_root is not None or (name == 'synthetic' and data_dir is None):
@@ -376,8 +377,9 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument('--dataset')
   parser.add_argument('--data-root', help='parse annotations (blank canvas)')
   parser.add_argument('--data-dir', help='TFDS records (scenes when built from clips)')
-  parser.add_argument('--num-samples', type=int, default=20,
-                      help='with --checkpoint: K futures per window')
+  parser.add_argument('--num-samples', type=int,
+                      help='with --checkpoint: K futures per window (default 20; a GoalNet-Det '
+                      'checkpoint predicts one)')
   parser.add_argument('--no-ttst', action='store_true',
                       help='with --checkpoint: sample goals without TTST')
   parser.add_argument('--ttst-threshold', type=float,
@@ -390,7 +392,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                       help='with --checkpoint: the step-45 goal heatmap under the tracks')
   args = parser.parse_args(argv)
   from data_prep import common as data_common
-  from goalnet_jax import checkpoints, windows
+  from goalnet_jax import checkpoints, inference, windows
   try:
     if args.checkpoint:
       written = from_checkpoint(args.checkpoint, args.windows, args.out_dir, split=args.split,
@@ -405,8 +407,8 @@ def main(argv: Sequence[str] | None = None) -> int:
       written = from_files(args.input, args.predictions, args.out_dir)
     else:
       raise VisualizeError('pass --checkpoint, or --input and --predictions')
-  except (VisualizeError, predict.PredictInputError, windows.SplitError,
-          checkpoints.CheckpointError, data_common.DatasetError) as e:
+  except (VisualizeError, predict.PredictInputError, inference.ModelKindError,
+          windows.SplitError, checkpoints.CheckpointError, data_common.DatasetError) as e:
     print(f'error: {e}', file=sys.stderr)
     return 2
   print(f'wrote {len(written)} PNG files to {args.out_dir}')

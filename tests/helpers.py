@@ -39,22 +39,24 @@ def assert_same_predictions(got, want, keys=('goals', 'centers', 'boxes', 'proba
                                  atol=atol, err_msg=key)
 
 
-def make_workdir(path: pathlib.Path, *, with_bbox: bool = True, scene: str = 'none'
-                 ) -> pathlib.Path:
+def make_workdir(path: pathlib.Path, *, with_bbox: bool = True, scene: str = 'none',
+                 kind: str = 'goalnet') -> pathlib.Path:
   """A training workdir holding a random smallest GoalNet (no ASPP, attention gates or
-  normalisation layers: its programs compile fastest) and bbox module; ``scene`` is its
-  ``model.scene``: 'none' (trajectory-only), 'rgb' or 'features' (ConvNeXt-T trunk + head).
-  The released model's tests cover the full trajectory module."""
+  normalisation layers: its programs compile fastest), or GoalNet-Det with ``kind='det'``, and
+  bbox module; ``scene`` is its ``model.scene``: 'none' (trajectory-only), 'rgb' or 'features'
+  (ConvNeXt-T trunk + head). The released model's tests cover the full trajectory module."""
+  model = {'kind': kind, 'scene': scene, 'aspp': False, 'attention': False, 'norm': 'none',
+           'dtype': 'float32'}
+  if kind == 'det':
+    model['downsample'] = 'max'
   config = ml_collections.ConfigDict({
       'data': {'name': 'jaad', 'scale': TINY_SCALE, 'image_size': list(TINY_IMAGE_SIZE)},
-      'model': {'scene': scene, 'aspp': False, 'attention': False, 'norm': 'none',
-                'dtype': 'float32'}})
+      'model': model})
   checkpoints.save_config(config, path)
-  h, w = TINY_CANVAS
-  image = None if scene == 'none' else jnp.zeros((1, h, w, 3))
-  variables = models.random_variables(checkpoints.model_from_config(config),
-                                      jnp.zeros((1, h, w, 15)), jnp.zeros((1, h, w, 1)), image,
-                                      kernel_std=None)
+  module = checkpoints.model_from_config(config)
+  variables = models.random_variables(
+      module, *models.init_inputs(module, *TINY_CANVAS, with_scene=scene != 'none'),
+      kernel_std=None)
   items = [(checkpoints.BEST_DIR, variables)]
   if with_bbox:
     bbox_variables = models.random_variables(models.BBoxWH(), jnp.zeros((1, models.BBOX_IN)))

@@ -78,3 +78,16 @@ def test_init_compile_measures_differences_in_units_in_the_last_place():
   got = np.array([one_up, three_toward_zero, 0.0], np.float32)
   assert init_compile.ulps(np.array([1.0, -0.5, 0.0], np.float32), got) == 3.0
   assert init_compile.ulps(got, got) == 0.0
+
+
+def test_the_det_module_has_a_train_and_a_one_future_inference_case(tmp_path):
+  assert run.main(['--quick', '--modules', 'det', '--sections', 'train,inference',
+                   '--out', str(tmp_path)]) == 0
+  data = json.loads((tmp_path / 'results.json').read_text())
+  (train,) = data['train']
+  assert train['module'] == 'det'
+  _check_positive(train, TIMED_FIELDS + ('samples_per_s',))
+  (infer,) = data['inference']  # no goals to sample: one case, not one per goal method
+  assert infer['module'] == 'det' and infer['num_samples'] == 1
+  assert infer['goals'] == 'one future'
+  _check_positive(infer, TIMED_FIELDS + ('s_per_trajectory',))

@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from goalnet_jax import evaluate, export, predict, visualize
+from goalnet_jax import evaluate, export, inference, predict, visualize
 
 import helpers
 
@@ -31,10 +31,10 @@ def _flag_help(text: str, flag: str) -> str:
 
 
 def test_decode_chunk_is_at_most_n_goals_per_call(tmp_path, capsys):
-  assert predict.decode_chunk_of(20, None) is None
-  assert predict.decode_chunk_of(20, 20) is None and predict.decode_chunk_of(20, 32) is None
-  assert predict.decode_chunk_of(20, 4) == 4 and predict.decode_chunk_of(20, 6) == 2
-  assert predict.decode_chunk_of(4, 3) == 1
+  assert inference.decode_chunk_of(20, None) is None
+  assert inference.decode_chunk_of(20, 20) is None and inference.decode_chunk_of(20, 32) is None
+  assert inference.decode_chunk_of(20, 4) == 4 and inference.decode_chunk_of(20, 6) == 2
+  assert inference.decode_chunk_of(4, 3) == 1
   texts = {name: _flag_help(_help(name, capsys), '--decode-chunk')
            for name in ('predict', 'evaluate', 'export')}
   for text in texts.values():

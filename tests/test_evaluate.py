@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goalnet_jax import baselines, evaluate, windows
+from goalnet_jax import baselines, evaluate, scoring, windows
 from helpers import make_workdir
 
 
@@ -53,13 +53,13 @@ def _noisy_cv(batch, num_samples, ttst, salt):
 def test_results_do_not_depend_on_batch_size():
   from data_prep import synthetic
   boxes = synthetic.load_windows('test').boxes[:12]
-  results = [evaluate.evaluate_batches(windows.window_batches(boxes, b), _noisy_cv,
+  results = [scoring.evaluate_batches(windows.window_batches(boxes, b), _noisy_cv,
                                        num_samples=6, nll_samples=8)
              for b in (4, 5)]
   assert results[0]['num_windows'] == results[1]['num_windows'] == 12
   for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse', 'kde_nll'):
     np.testing.assert_allclose(results[0][key], results[1][key], rtol=1e-5, err_msg=key)
-  limited = evaluate.evaluate_batches(
+  limited = scoring.evaluate_batches(
       windows.limit_windows(windows.window_batches(boxes, 4), 7), _noisy_cv, num_samples=6)
   assert limited['num_windows'] == 7
 
@@ -68,12 +68,12 @@ def test_top1_metrics_score_the_first_of_ranked_futures():
   from data_prep import synthetic
   boxes = synthetic.load_windows('test').boxes[:12]
   batches = lambda: windows.window_batches(boxes, 4)
-  ranked = evaluate.evaluate_batches(batches(), _noisy_cv, num_samples=6, ranked=True)
-  first = evaluate.evaluate_batches(batches(), lambda *a: _noisy_cv(*a)[:, :1], num_samples=6)
+  ranked = scoring.evaluate_batches(batches(), _noisy_cv, num_samples=6, ranked=True)
+  first = scoring.evaluate_batches(batches(), lambda *a: _noisy_cv(*a)[:, :1], num_samples=6)
   for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse'):
     np.testing.assert_allclose(ranked[f'top1_{key}'], first[key], rtol=1e-6, err_msg=key)
     assert ranked[key] < ranked[f'top1_{key}']  # the best of 6 beats any one of them
-  assert not any(key.startswith('top1_') for key in evaluate.evaluate_batches(
+  assert not any(key.startswith('top1_') for key in scoring.evaluate_batches(
       batches(), _noisy_cv, num_samples=6))
   table = evaluate.markdown_table('m', ranked)
   assert table.splitlines()[3].startswith('| m, top-1 (the most probable future) | ')
@@ -208,8 +208,8 @@ def test_records_and_annotations_agree(tmp_path):
   assert code == 0
   from_records = json.loads(prefix.with_suffix('.json').read_text())['metrics']
   boxes = synthetic.load_windows('test', size=2).boxes
-  direct = evaluate.evaluate_batches(windows.window_batches(boxes, 7),
-                                     evaluate.constant_velocity_batch, num_samples=1)
+  direct = scoring.evaluate_batches(windows.window_batches(boxes, 7),
+                                     scoring.constant_velocity_batch, num_samples=1)
   assert from_records['num_windows'] == direct['num_windows'] == len(boxes)
   for key in ('mse_15', 'mse_30', 'mse_45', 'cmse', 'cfmse'):
     np.testing.assert_allclose(from_records[key], direct[key], rtol=1e-5, err_msg=key)
@@ -232,14 +232,14 @@ def test_random_subset_scores_exactly_the_drawn_windows(tmp_path, capsys):
   chosen = windows.random_subset(len(boxes), 9, 3)
   assert records['settings']['subset_records'] == chosen.tolist()
   assert len(set(chosen.tolist())) == 9 and chosen.max() > 9  # random, not the first nine
-  direct = evaluate.evaluate_batches(windows.window_batches(boxes[chosen], 5, chosen),
-                                     evaluate.constant_velocity_batch, num_samples=1)
+  direct = scoring.evaluate_batches(windows.window_batches(boxes[chosen], 5, chosen),
+                                     scoring.constant_velocity_batch, num_samples=1)
   # Without --data-dir the synthetic windows come from the generator at its default size.
   generated = synthetic.load_windows('test').boxes
   picked = windows.random_subset(len(generated), 9, 3)
   assert annotations['settings']['subset_records'] == picked.tolist()
-  direct_generated = evaluate.evaluate_batches(
-      windows.window_batches(generated[picked], 5, picked), evaluate.constant_velocity_batch,
+  direct_generated = scoring.evaluate_batches(
+      windows.window_batches(generated[picked], 5, picked), scoring.constant_velocity_batch,
       num_samples=1)
   for key in ('mse_15', 'mse_45', 'cmse', 'cfmse'):
     np.testing.assert_allclose(records['metrics'][key], direct[key], rtol=1e-5, err_msg=key)

@@ -12,7 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from goalnet_jax import export, exported, predict, readouts, sampling
+from goalnet_jax import export, exported, inference, predict, readouts, sampling
+from goalnet_jax.predictor import Predictor, scene_canvas
 
 import helpers
 from conftest import REPO_ROOT
@@ -100,7 +101,7 @@ def test_loads_without_flax_and_predicts_like_the_checkpoint(workdir, exported_f
   got = _predict_in_fresh_process(exported_file, tmp_path, boxes=boxes, seeds=seeds)
   assert got['goals'].shape == (3, K, 2) and got['boxes'].shape == (3, K, 45, 4)
   assert (np.diff(got['probabilities'], axis=1) <= 0).all()  # most probable first
-  _assert_same_predictions(got, predict.Predictor(workdir, num_samples=K)(boxes, seeds=seeds))
+  _assert_same_predictions(got, Predictor(workdir, num_samples=K)(boxes, seeds=seeds))
 
 
 def _write_frames(folder: pathlib.Path, count: int) -> list[str]:
@@ -150,7 +151,7 @@ def test_scene_model_exports_with_scenes_as_an_input(tmp_path_factory, tmp_path,
     helpers.assert_same_predictions(got, want, keys=('goals', 'centers', 'boxes'))
 
   # Without flax or the model code, from the canvases predict makes of the frames.
-  scenes = np.stack([predict.scene_canvas(cv2.cvtColor(cv2.imread(str(tmp_path / f)),
+  scenes = np.stack([scene_canvas(cv2.cvtColor(cv2.imread(str(tmp_path / f)),
                                                        cv2.COLOR_BGR2RGB),
                                           helpers.TINY_SCALE, helpers.TINY_CANVAS)
                      for f in frames])
@@ -243,12 +244,12 @@ def test_several_platforms_lower_on_a_cpu_machine(workdir, tmp_path):
 
 def test_files_exported_before_the_ranking_still_predict(workdir, tmp_path, monkeypatch):
   # Such a file returns goals, centres and boxes in sampling order, and has no readout field.
-  unranked = predict.predict_fn
+  unranked = inference.predict_fn
 
   def predict_fn(*args, **kwargs):
     return {k: v for k, v in unranked(*args, **kwargs).items() if k != 'probabilities'}
 
-  monkeypatch.setattr(predict, 'predict_fn', predict_fn)
+  monkeypatch.setattr(inference, 'predict_fn', predict_fn)
   metadata, serialized = export.export_predictor(str(workdir), num_samples=K)
   monkeypatch.undo()
   del metadata['readout']
@@ -260,7 +261,7 @@ def test_files_exported_before_the_ranking_still_predict(workdir, tmp_path, monk
   out = old(boxes, seeds)
   assert sorted(out) == ['boxes', 'centers', 'goals']
   # The same futures as the checkpoint's, in another order.
-  want = predict.Predictor(workdir, num_samples=K)(boxes, seeds=seeds)
+  want = Predictor(workdir, num_samples=K)(boxes, seeds=seeds)
   helpers.assert_same_predictions({'goals': np.sort(out['goals'][..., 0], axis=1)},
                                   {'goals': np.sort(want['goals'][..., 0], axis=1)})
   tracks = tmp_path / 'tracks.json'
@@ -280,7 +281,7 @@ def test_one_future_exports_the_default_readout(workdir, tmp_path):
   assert loaded.num_samples == 1 and loaded.metadata['readout'] == readouts.DEFAULT
   boxes = walking_tracks(3)
   got = loaded(boxes, sampling.prediction_seeds(0, np.arange(3)))
-  want = predict.Predictor(workdir, num_samples=1)(boxes, seeds=sampling.prediction_seeds(0, np.arange(3)))
+  want = Predictor(workdir, num_samples=1)(boxes, seeds=sampling.prediction_seeds(0, np.arange(3)))
   _assert_same_predictions(got, want)
   assert (got['probabilities'] == 1).all()
 

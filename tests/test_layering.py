@@ -56,3 +56,26 @@ def test_the_records_open_below_both_of_their_readers():
   assert 'goalnet_jax.data_source' in graph['goalnet_jax.windows']
   assert 'goalnet_jax.data_source' in graph['goalnet_jax.input_pipeline']
   assert 'goalnet_jax.input_pipeline' not in graph['goalnet_jax.windows']
+
+
+# The command lines of inference and scoring: the cores below them must not reach up into one.
+PREDICTION_CLIS = {f'goalnet_jax.{name}' for name in
+                   ('predict', 'evaluate', 'stream', 'visualize', 'export', 'train', 'train_bbox')}
+
+
+def _reachable(graph: dict[str, set[str]], start: str) -> set[str]:
+  seen, stack = set(), [start]
+  while stack:
+    for module in graph.get(stack.pop(), ()):
+      if module not in seen:
+        seen.add(module)
+        stack.append(module)
+  return seen
+
+
+@pytest.mark.parametrize('core', ['goalnet_jax.inference', 'goalnet_jax.predictor',
+                                  'goalnet_jax.scoring', 'goalnet_jax.validation'])
+def test_the_prediction_and_scoring_cores_import_no_command_line(core):
+  graph = import_graph()
+  assert core in graph
+  assert not _reachable(graph, core) & PREDICTION_CLIS

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from goalnet_jax import heatmaps, predict, readouts, sampling
+from goalnet_jax import heatmaps, inference, predict, readouts, sampling
+from goalnet_jax.predictor import Predictor, scene_canvas
 
 import helpers
 
@@ -34,8 +35,8 @@ def workdir(tmp_path_factory) -> pathlib.Path:
 
 
 @pytest.fixture(scope='session')
-def predictor(workdir) -> predict.Predictor:
-  return predict.Predictor(workdir, num_samples=4)
+def predictor(workdir) -> Predictor:
+  return Predictor(workdir, num_samples=4)
 
 
 def test_predictor_shapes_units_and_determinism(predictor):
@@ -59,7 +60,7 @@ def test_chunked_decode_and_box_fallback(predictor):
   obs = walking_tracks(3)
   key = jax.random.key(0)
   whole = predictor(obs, rng=key)  # same shapes as above: no new compilation
-  chunked = predict.predict_fn(predictor.model, predictor.variables, None, jnp.asarray(obs),
+  chunked = inference.predict_fn(predictor.model, predictor.variables, None, jnp.asarray(obs),
                                None, jax.random.split(key, 3), num_samples=4, ttst=True,
                                rel_threshold=predictor.rel_threshold, scale=SCALE,
                                canvas=CANVAS, decode_chunk=2)
@@ -72,8 +73,8 @@ def test_chunked_decode_and_box_fallback(predictor):
   np.testing.assert_allclose(size, np.broadcast_to(last[:, None, None], size.shape), atol=1e-3)
 
 
-def _step45_logits(predictor: predict.Predictor, obs: np.ndarray) -> jnp.ndarray:
-  return predict.goal_logits_fn(predictor.model, predictor.variables, jnp.asarray(obs), None,
+def _step45_logits(predictor: Predictor, obs: np.ndarray) -> jnp.ndarray:
+  return inference.goal_logits_fn(predictor.model, predictor.variables, jnp.asarray(obs), None,
                                 scale=SCALE, canvas=CANVAS)[..., -1]
 
 
@@ -101,7 +102,7 @@ def test_one_future_readouts(workdir, predictor):
   logits = _step45_logits(predictor, obs)
 
   def one(readout: str, rng=keys, **kwargs) -> dict[str, np.ndarray]:
-    out = predict.Predictor(workdir, num_samples=1, readout=readout, **kwargs)(obs, rng=rng)
+    out = Predictor(workdir, num_samples=1, readout=readout, **kwargs)(obs, rng=rng)
     assert out['boxes'].shape == (3, 1, 45, 4) and (out['probabilities'] == 1).all()
     return out
 
@@ -132,7 +133,7 @@ def test_one_future_readouts(workdir, predictor):
   helpers.assert_same_predictions(
       one('mean_goal'), {'goals': (futures['goals'] * p[..., 0]).sum(1, keepdims=True)})
   with pytest.raises(ValueError, match='readout'):
-    predict.Predictor(workdir, num_samples=1, readout='median')
+    Predictor(workdir, num_samples=1, readout='median')
 
 
 def _track_json(boxes: np.ndarray, **extra) -> dict:
@@ -204,7 +205,7 @@ def test_tracks_partly_in_the_image_are_predicted(predictor):
   # Walking out of the frame: the first observed box still overlaps the image.
   obs = walking_tracks(3)
   obs[1] += [1000.0, 0.0, 1000.0, 0.0]
-  assert predict.tracks_outside_image(obs, IMAGE_SIZE).tolist() == [False, False, False]
+  assert inference.tracks_outside_image(obs, IMAGE_SIZE).tolist() == [False, False, False]
   data = _track_json(obs)
   predict.parse_tracks(data, need_scene=False, base_dir=pathlib.Path('.'))
   assert predictor(obs, rng=jax.random.key(0))['boxes'].shape == (3, 4, 45, 4)
@@ -228,7 +229,7 @@ def test_goal_heatmap_is_the_step_45_goal_map(predictor):
   heatmap = predictor.goal_heatmap(obs)
   assert heatmap.shape == (3, *CANVAS) and heatmap.dtype == np.float32
   assert (heatmap > 0).all() and (heatmap < 1).all()
-  logits = predict.goal_logits_fn(predictor.model, predictor.variables, jnp.asarray(obs), None,
+  logits = inference.goal_logits_fn(predictor.model, predictor.variables, jnp.asarray(obs), None,
                                   scale=SCALE, canvas=CANVAS)
   assert logits.shape == (3, *CANVAS, 45)
   np.testing.assert_allclose(heatmap, jax.nn.sigmoid(logits[..., -1]), rtol=1e-6)
@@ -262,6 +263,6 @@ def test_scene_required_and_cli_error_exit(workdir, tmp_path, capsys):
 
 def test_scene_canvas_pads_bottom_right():
   image = np.full((1080, 1920, 3), 200, np.uint8)
-  canvas = predict.scene_canvas(image, SCALE, CANVAS)
+  canvas = scene_canvas(image, SCALE, CANVAS)
   assert canvas.shape == (*CANVAS, 3)
   assert (canvas[:54, :96] == 200).all() and (canvas[54:] == 0).all()

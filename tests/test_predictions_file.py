@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from goalnet_jax import evaluate, export, metrics, predict, sampling
+from goalnet_jax.predictor import Predictor
 from goalnet_jax.windows import annotation_split, random_subset
 
 import helpers
@@ -164,7 +165,7 @@ def test_predict_split_writes_what_evaluate_scores(synthetic_windows, tmp_path):
     np.testing.assert_array_equal(ckpt['frame'], synthetic_windows.scene_frames[:5])
     boxes = ckpt['boxes']
   # Window i has seed prediction_seeds(1, [i]), as the JSON path gives track i.
-  want = predict.Predictor(workdir, num_samples=K)(
+  want = Predictor(workdir, num_samples=K)(
       synthetic_windows.boxes[:3, :15], seeds=sampling.prediction_seeds(1, np.arange(3)))
   np.testing.assert_allclose(boxes[:3], want['boxes'], rtol=0, atol=1e-4)
   assert evaluate.main(['--predictions', str(tmp_path / 'ckpt.npz'), '--dataset', 'synthetic',
@@ -201,7 +202,7 @@ def test_predict_split_subset_is_what_evaluate_subset_scores(synthetic_windows, 
     boxes = got['boxes']
   # Record r keeps its seed window_seeds(1, [r]), whichever windows are drawn with it. The
   # check predicts in the command's batches of 3, the second one padded (its compiled program).
-  predictor = predict.Predictor(workdir, num_samples=K)
+  predictor = Predictor(workdir, num_samples=K)
   take = np.minimum(np.arange(6), 3)
   obs = synthetic_windows.boxes[records, :15][take]
   seeds = sampling.window_seeds(1, records)[take]

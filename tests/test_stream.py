@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from goalnet_jax import stream_demo
-from goalnet_jax import predict, sampling, stream, tracks
+from goalnet_jax import inference, sampling, stream, stream_demo, tracks
+from goalnet_jax.predictor import Predictor
 
 import helpers
 
@@ -183,8 +183,8 @@ def workdir(tmp_path_factory) -> pathlib.Path:
 
 
 @pytest.fixture(scope='module')
-def tiny(workdir) -> predict.Predictor:
-  return predict.Predictor(workdir, num_samples=K)
+def tiny(workdir) -> Predictor:
+  return Predictor(workdir, num_samples=K)
 
 
 def recording_stream(tiny, **kwargs) -> tuple[stream.StreamingPredictor, Recorder]:
@@ -232,14 +232,14 @@ def test_stream_gaps_restarts_and_seeds(tiny):
 def test_changing_number_of_tracks_reuses_compiled_shapes(tiny):
   s, recorder = recording_stream(tiny, batch_sizes=(4,))
   counts = [1, 3, 4, 2, 6, 8, 5, 7, 1, 2]
-  before = predict.predict_fn._cache_size()
+  before = inference.predict_fn._cache_size()
   for frame in range(14 + len(counts)):
     active = counts[max(0, frame - 14)]
     s.update(frame, {i: walker(i, frame) for i in range(8) if i < active or frame < 14})
   assert [len(c['obs']) for c in recorder.calls] == [
       stream.padded_batch_size(n, (4,)) for n in counts]
   assert {len(c['obs']) for c in recorder.calls} == {4, 8}
-  assert predict.predict_fn._cache_size() - before <= 2  # batch 4 and 8 at most
+  assert inference.predict_fn._cache_size() - before <= 2  # batch 4 and 8 at most
 
 
 def test_frame_rate_image_size_and_predict_every(tiny):
