@@ -270,12 +270,16 @@ class StreamingPredictor:
 
 def prediction_record(frame: int, futures: Mapping[int, Future]) -> dict[str, Any]:
   """The JSON line of one frame (source pixels rounded to 0.01, probabilities to 1e-4)."""
+  def rounded(values: np.ndarray, places: int) -> list:
+    # In float64: a float32 rounded to 0.01 is written as the float64 nearest to it
+    # (827.02001953125 for 827.02).
+    return np.round(np.asarray(values, np.float64), places).tolist()
+
   def prediction(track_id: int, future: Future) -> dict[str, Any]:
     out = {'id': int(track_id), 'frames': future.frames.tolist()}
     if future.probabilities is not None:
-      out['probabilities'] = np.round(future.probabilities, 4).tolist()
-    return out | {'goals': np.round(future.goals, 2).tolist(),
-                  'boxes': np.round(future.boxes, 2).tolist()}
+      out['probabilities'] = rounded(future.probabilities, 4)
+    return out | {'goals': rounded(future.goals, 2), 'boxes': rounded(future.boxes, 2)}
 
   return {'frame': frame, 'predictions': [prediction(i, f) for i, f in futures.items()]}
 

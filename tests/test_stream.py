@@ -156,6 +156,11 @@ def test_prediction_record_with_and_without_probabilities():
   # A file exported before the ranking gives no probabilities: the line has none.
   unranked = stream.Future(frames, boxes, boxes[..., :2], goals)
   assert 'probabilities' not in stream.prediction_record(30, {4: unranked})['predictions'][0]
+  # The model's float32 values are written as rounded, not as the float64 nearest the float32.
+  single = stream.Future(frames, np.full((1, 3, 4), 827.02, np.float32), boxes[:1, :, :2],
+                         goals[:1].astype(np.float32), np.array([0.12370001], np.float32))
+  line = json.dumps(stream.prediction_record(30, {4: single}))
+  assert '827.02,' in line and '"probabilities": [0.1237]' in line and '[10.0, 20.0]' in line
 
 
 # --- StreamingPredictor on a tiny model ----------------------------------------------------
