@@ -34,7 +34,8 @@ Command line (one JSON line per frame: ``{"frame", "predictions": [{"id", "frame
 0.01, probabilities to 1e-4, written and flushed frame by frame)::
 
   python -m goalnet_jax.stream --checkpoint checkpoints/jaad_trajectory_only \\
-      --tracks tracks.txt --predictions preds.jsonl [--fps 30] [--image-size 1920x1080]
+      --tracks tracks.txt --predictions preds.jsonl [--fps 30] [--image-size 1920x1080] \\
+      [--top N] [--decimals D]
   # With the video the tracks come from: also the annotated video (observed tracks in cyan,
   # predicted centre tracks in green, the most probable boldest with its final box and
   # probability, goals as white dots)
@@ -46,6 +47,13 @@ order; see ``goalnet_jax.tracks``). With ``--video``, MOT frame n is the video's
 the frame rate and size come from the video. A bad line, a video that cannot be read or that
 ends before the tracks do is one error line (exit code 2) naming the file, line or frame;
 everything written before it stays in the outputs.
+
+For long videos: ``--top N`` writes only the N most probable futures of each track (their
+probabilities as they are, so they sum to less than 1; it needs a model that ranks its futures,
+and N at most K), ``--decimals D`` rounds the pixels to D decimals (2: 0.01 px, the default; 1:
+0.1 px; 0: whole pixels, written as integers). The 150 frames of ``goalnet_jax.stream_demo``
+(K = 20, 744 track predictions): 23.1 MB in full, 20.6 MB with ``--decimals 1``, 3.3 MB with
+``--top 3 --decimals 1``, 1.2 MB with ``--top 1 --decimals 1``.
 """
 
 from __future__ import annotations
@@ -66,6 +74,9 @@ from goalnet_jax import tracks
 DEFAULT_BATCH_SIZES = (1, 4, 8, 16, 32)
 DEFAULT_MAX_GAP_S = 0.2
 DEFAULT_NUM_SAMPLES = 20
+# Decimals of the source-pixel coordinates in the JSON lines: 0.01 px, 0.1 px or whole pixels.
+DEFAULT_DECIMALS = 2
+RECORD_DECIMALS = (0, 1, 2)
 
 
 class StreamError(ValueError):
@@ -268,18 +279,38 @@ class StreamingPredictor:
 # --- Command line --------------------------------------------------------------------------
 
 
-def prediction_record(frame: int, futures: Mapping[int, Future]) -> dict[str, Any]:
-  """The JSON line of one frame (source pixels rounded to 0.01, probabilities to 1e-4)."""
+def prediction_record(frame: int, futures: Mapping[int, Future], *, top: int | None = None,
+                      decimals: int = DEFAULT_DECIMALS) -> dict[str, Any]:
+  """The JSON line of one frame: source pixels rounded to ``decimals`` (0, 1 or 2: 1, 0.1 or
+  0.01 px; integers at 0), probabilities to 1e-4; with ``top``, only each track's ``top`` most
+  probable futures (their probabilities as they are, not renormalised).
+
+  Raises:
+    StreamError: ``top`` below 1 or a track without probabilities to rank by, or ``decimals``
+      not 0, 1 or 2.
+  """
+  if top is not None and top < 1:
+    raise StreamError(f'top {top}: must be >= 1')
+  if decimals not in RECORD_DECIMALS:
+    raise StreamError(f'decimals {decimals}: must be 0, 1 or 2')
+
   def rounded(values: np.ndarray, places: int) -> list:
     # In float64: a float32 rounded to 0.01 is written as the float64 nearest to it
     # (827.02001953125 for 827.02).
-    return np.round(np.asarray(values, np.float64), places).tolist()
+    values = np.round(np.asarray(values, np.float64), places)
+    # Integers at 0 decimals: "123" where a float would be written "123.0".
+    return (values.astype(np.int64) if places == 0 else values).tolist()
 
   def prediction(track_id: int, future: Future) -> dict[str, Any]:
+    if top is not None and future.probabilities is None:
+      raise StreamError(f'top {top}: track {track_id} has no probabilities to rank its '
+                        'futures by')
+    kept = slice(top)  # the futures come most probable first; top None keeps them all
     out = {'id': int(track_id), 'frames': future.frames.tolist()}
     if future.probabilities is not None:
-      out['probabilities'] = rounded(future.probabilities, 4)
-    return out | {'goals': rounded(future.goals, 2), 'boxes': rounded(future.boxes, 2)}
+      out['probabilities'] = rounded(future.probabilities[kept], 4)
+    return out | {'goals': rounded(future.goals[kept], decimals),
+                  'boxes': rounded(future.boxes[kept], decimals)}
 
   return {'frame': frame, 'predictions': [prediction(i, f) for i, f in futures.items()]}
 
@@ -374,6 +405,10 @@ def run(args: argparse.Namespace) -> int:
                       'write it)')
   if args.fps is not None and not is_frame_rate(args.fps):
     raise StreamError(f'--fps {args.fps:g}: must be a positive, finite frame rate')
+  if args.top is not None and args.top < 1:
+    raise StreamError(f'--top {args.top}: must be >= 1')
+  if args.decimals not in RECORD_DECIMALS:
+    raise StreamError(f'--decimals {args.decimals}: must be 0, 1 or 2 (1, 0.1 or 0.01 px)')
   with contextlib.ExitStack() as stack:
     video = fps = image_size = None
     if args.video is not None:
@@ -394,6 +429,12 @@ def run(args: argparse.Namespace) -> int:
                                 deterministic=args.deterministic, seed=args.seed,
                                 predict_every=args.predict_every, max_gap_s=args.max_gap,
                                 batch_sizes=args.batch_sizes)
+    if args.top is not None and not stream.predictor.ranked:
+      raise StreamError(f'--top {args.top}: {model} gives no probabilities to rank the futures '
+                        'by (exported before the ranking: export it again)')
+    if args.top is not None and args.top > stream.num_samples:
+      raise StreamError(f'--top {args.top}: more than the {stream.num_samples} futures per '
+                        'track')
     predictions_path = pathlib.Path(args.predictions)
     predictions_path.parent.mkdir(parents=True, exist_ok=True)
     lines = stack.enter_context(predictions_path.open('w'))
@@ -419,7 +460,8 @@ def run(args: argparse.Namespace) -> int:
         futures = stream.update(frame, boxes)
       except StreamError as e:
         raise StreamError(f'{tracks_path}: {e}') from None
-      lines.write(json.dumps(prediction_record(frame, futures)) + '\n')
+      record = prediction_record(frame, futures, top=args.top, decimals=args.decimals)
+      lines.write(json.dumps(record) + '\n')
       lines.flush()
       if writer is not None:
         writer.write(render(image, stream, boxes, futures))
@@ -446,6 +488,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                            '1920x1080)')
   parser.add_argument('--num-samples', type=int,
                       help=f'K futures per track (default {DEFAULT_NUM_SAMPLES}, with TTST)')
+  parser.add_argument('--top', type=int, metavar='N',
+                      help='write only the N most probable futures of each track (a smaller '
+                      'file for long videos; needs a model that ranks its futures)')
+  parser.add_argument('--decimals', type=int, default=DEFAULT_DECIMALS, metavar='D',
+                      help='decimals of the pixel coordinates written: 2 (0.01 px, the '
+                      'default), 1 or 0')
   parser.add_argument('--deterministic', action='store_true',
                       help='one future per track (the goal-map readout of predict '
                       '--num-samples 1): lowest latency')

@@ -163,6 +163,30 @@ def test_prediction_record_with_and_without_probabilities():
   assert '827.02,' in line and '"probabilities": [0.1237]' in line and '[10.0, 20.0]' in line
 
 
+def test_prediction_record_top_and_decimals():
+  frames = np.arange(31, 33)
+  boxes = np.random.default_rng(0).uniform(0, 1000, (5, 2, 4))
+  goals = boxes[:, -1, :2]
+  probabilities = np.array([0.4, 0.3, 0.15, 0.1, 0.05])
+  future = stream.Future(frames, boxes, boxes[..., :2], goals, probabilities)
+  full = stream.prediction_record(30, {4: future})['predictions'][0]
+  top = stream.prediction_record(30, {4: future}, top=3, decimals=1)['predictions'][0]
+  assert top['probabilities'] == [0.4, 0.3, 0.15]
+  np.testing.assert_allclose(top['boxes'], np.round(boxes[:3], 1))
+  np.testing.assert_allclose(top['goals'], np.round(goals[:3], 1))
+  assert top['frames'] == full['frames'] == [31, 32]
+  whole = stream.prediction_record(30, {4: future}, decimals=0)['predictions'][0]
+  assert all(type(v) is int for v in np.ravel(whole['boxes']).tolist())
+  np.testing.assert_array_equal(whole['boxes'], np.round(boxes))
+  with pytest.raises(stream.StreamError, match='top 0: must be >= 1'):
+    stream.prediction_record(30, {}, top=0)
+  with pytest.raises(stream.StreamError, match='decimals 3: must be 0, 1 or 2'):
+    stream.prediction_record(30, {}, decimals=3)
+  unranked = stream.Future(frames, boxes, boxes[..., :2], goals)
+  with pytest.raises(stream.StreamError, match='top 1: track 4 has no probabilities'):
+    stream.prediction_record(30, {4: unranked}, top=1)
+
+
 # --- StreamingPredictor on a tiny model ----------------------------------------------------
 
 
@@ -391,8 +415,32 @@ def test_cli_video_shorter_than_the_tracks(workdir, demo, tmp_path, capsys):
   assert len(written) == 30 and frames == 30
 
 
+def test_cli_top_and_decimals_are_the_full_file_cut_and_rounded(workdir, demo, tmp_path):
+  _, tracks_path = demo
+  runs = {name: run_cli(workdir, tmp_path, tracks_path, '--num-samples', '4', *extra)
+          for name, extra in [('full', []), ('top', ['--top', '3']),
+                              ('decimals', ['--decimals', '1'])]}
+  assert [code for code, _, _ in runs.values()] == [0, 0, 0]
+  full, top, decimals = ([p for line in lines for p in line['predictions']]
+                         for _, lines, _ in runs.values())
+  assert len(full) == len(top) == len(decimals) > 0
+  for whole, cut, rounded in zip(full, top, decimals):
+    assert np.asarray(whole['boxes']).shape == (4, 45, 4)
+    assert np.asarray(cut['boxes']).shape == (3, 45, 4)
+    assert cut['probabilities'] == whole['probabilities'][:3]
+    assert (np.diff(cut['probabilities']) <= 0).all()  # the most probable first
+    assert cut['boxes'] == whole['boxes'][:3] and cut['goals'] == whole['goals'][:3]
+    assert rounded['probabilities'] == whole['probabilities']
+    for key in ('boxes', 'goals'):
+      tenths = np.asarray(rounded[key]) * 10
+      np.testing.assert_allclose(tenths, np.round(tenths), atol=1e-6)  # multiples of 0.1
+      # Within 0.05 of the 0.01-px value: rounding to 0.01 never crosses a 0.05 boundary.
+      np.testing.assert_allclose(rounded[key], whole[key], rtol=0, atol=0.05 + 1e-9)
+
+
 @pytest.mark.parametrize('case', ['unreadable video', 'out of order', 'video without out',
-                                  'fps 0', 'fps -25', 'fps inf', 'fps nan'])
+                                  'fps 0', 'fps -25', 'fps inf', 'fps nan', 'top 0', 'top 3',
+                                  'decimals 3', 'decimals -1'])
 def test_cli_input_errors(workdir, demo, tmp_path, capsys, case):
   video, tracks_path = demo
   extra, video_arg = [], None
@@ -403,19 +451,24 @@ def test_cli_input_errors(workdir, demo, tmp_path, capsys, case):
   elif case == 'video without out':
     extra = ['--video', str(video)]
   else:
-    extra = ['--fps', case.split()[1]]
+    flag, value = case.split()
+    extra = [f'--{flag}', value]
   code, written, _ = run_cli(workdir, tmp_path, tracks_path, *extra, video=video_arg)
   err = capsys.readouterr().err
   errors = [line for line in err.splitlines() if line.startswith('error: ')]
   assert code == 2 and len(errors) == 1
   want = {'unreadable video': f'{tmp_path / "fake.mp4"}: OpenCV cannot read',
           'out of order': f'{tracks_path}:2: frame 1 after frame 2',
-          'video without out': '--video and --out go together'}.get(
+          'video without out': '--video and --out go together',
+          'top 0': '--top 0: must be >= 1',
+          'top 3': f'--top 3: more than the {K} futures per track',
+          'decimals 3': '--decimals 3: must be 0, 1 or 2',
+          'decimals -1': '--decimals -1: must be 0, 1 or 2'}.get(
               case, f'--{case}: must be a positive, finite frame rate')
   assert want in errors[0]
   if case == 'out of order':
     assert [line['frame'] for line in written] == [1]
-  if case.startswith('fps'):  # refused before any prediction is written
+  if case.startswith(('fps', 'top', 'decimals')):  # refused before any prediction is written
     assert written == []
 
 
