@@ -37,8 +37,8 @@ Command line (one JSON line per frame: ``{"frame", "predictions": [{"id", "frame
       --tracks tracks.txt --predictions preds.jsonl [--fps 30] [--image-size 1920x1080] \\
       [--top N] [--decimals D]
   # With the video the tracks come from: also the annotated video (observed tracks in cyan,
-  # predicted centre tracks in green, the most probable boldest with its final box and
-  # probability, goals as white dots)
+  # predicted centre tracks in green with opacity by probability, the most probable boldest
+  # with its final box and probability, goals as white dots)
   python -m goalnet_jax.stream --checkpoint checkpoints/jaad_trajectory_only \\
       --tracks tracks.txt --video in.mp4 --out out.mp4
 

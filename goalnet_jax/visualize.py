@@ -2,11 +2,13 @@
 
 Observed centres and the last observed box in cyan, the ground-truth future centres and final box
 in red, the K predicted centre tracks in green, and the K sampled goals as white dots. When the
-futures come with their probabilities (``predict`` JSON, ``Predictor``), the most probable one is
-drawn boldest, with its final box and its probability; without them (prediction files from
-before the ranking), the final box is the best prediction's (the one closest to the ground truth
-by C_MSE; without ground truth, prediction 0). A legend in the top-left corner names them. The
-background is the scene frame, or a dark blank canvas.
+futures come with their probabilities (``predict`` JSON, ``Predictor``), each is drawn with an
+opacity of its probability over the most probable one's (at least ``FAINTEST_OPACITY``, so that
+none vanishes), the most probable opaque and boldest, with its final box and its probability;
+without them (prediction files from before the ranking), all are opaque and the final box is the
+best prediction's (the one closest to the ground truth by C_MSE; without ground truth,
+prediction 0). A legend in the top-left corner names them. The background is the scene frame, or
+a dark blank canvas.
 
 ``--goal-heatmap`` (with ``--checkpoint``) lays the step-45 goal heatmap under the tracks, as in
 the paper's Fig. 6: the sigmoid of the goal decoder's last map, which the goals are sampled from,
@@ -41,6 +43,7 @@ GOAL = (255, 255, 255)  # BGR white
 BLANK = (40, 40, 40)
 HEATMAP_COLORMAP = cv2.COLORMAP_PLASMA  # blue-purple-yellow: apart from the track colours
 HEATMAP_OPACITY = 0.7  # at the heatmap's maximum
+FAINTEST_OPACITY = 0.15  # of a future far less probable than the most probable one
 
 
 class VisualizeError(Exception):
@@ -184,6 +187,39 @@ def _label(image: np.ndarray, text: str, box: np.ndarray, color) -> None:
   cv2.putText(image, text, (x, y), font, scale, color, thickness, cv2.LINE_AA)
 
 
+def future_opacities(probabilities: np.ndarray) -> np.ndarray:
+  """(K,) the opacity of each future: its probability over the largest, at least
+  ``FAINTEST_OPACITY``."""
+  probabilities = np.asarray(probabilities, np.float64)
+  return np.clip(probabilities / max(float(probabilities.max()), 1e-12), FAINTEST_OPACITY, 1.0)
+
+
+def _translucent_polylines(image: np.ndarray, tracks: np.ndarray, opacities: Sequence[float],
+                           thicknesses: Sequence[int], color) -> None:
+  """Draws the (K, M, 2) polylines ``tracks`` in ``color``, each with its opacity and
+  thickness, in place; where they cross, the later one is on top.
+
+  The lines go into one alpha mask covering their bounding box, blended into the image once:
+  blending the image once per line would cost K image-sized blends per track of a video frame.
+  """
+  height, width = image.shape[:2]
+  margin = max(thicknesses)
+  points = np.round(tracks).astype(np.int32)
+  x1, y1 = corner = np.maximum(points.min(axis=(0, 1)) - margin, 0)
+  x2, y2 = np.minimum(points.max(axis=(0, 1)) + margin + 1, (width, height))
+  if x1 >= x2 or y1 >= y2:
+    return  # wholly outside the image
+  mask = np.zeros((y2 - y1, x2 - x1), np.uint8)
+  for pts, opacity, thickness in zip(points - corner, opacities, thicknesses):
+    # Anti-aliased edges mix into what is under them, as they would in colour.
+    cv2.polylines(mask, [pts.reshape(-1, 1, 2)], False, int(round(255 * opacity)), thickness,
+                  cv2.LINE_AA)
+  weights = mask.astype(np.float32) / 255
+  region = image[y1:y2, x1:x2]
+  # One pass in C: the same blend in numpy floats took 3-4 times as long.
+  region[:] = cv2.blendLinear(np.full_like(region, color), region, weights, 1 - weights)
+
+
 def draw_observed(image: np.ndarray, obs_boxes: np.ndarray) -> None:
   """The observed centres and the last observed box of one track, in place."""
   thick = line_thickness(image)
@@ -195,20 +231,26 @@ def draw_tracks(image: np.ndarray, obs_boxes: np.ndarray, pred_centers: np.ndarr
                 pred_boxes: np.ndarray, gt_boxes: np.ndarray | None = None, *,
                 goals: np.ndarray | None = None, probabilities: np.ndarray | None = None
                 ) -> None:
-  """One track's observed boxes, predictions (K centre tracks; the most probable boldest, with
-  its final box and probability, or without probabilities the final box of the best), ground
-  truth and goals drawn on ``image`` in place (arguments as ``draw``)."""
+  """One track's observed boxes, predictions (K centre tracks; with probabilities each with the
+  opacity ``future_opacities`` gives it, the most probable boldest, with its final box and
+  probability; without, all opaque, with the final box of the best), ground truth and goals
+  drawn on ``image`` in place (arguments as ``draw``)."""
   thick = line_thickness(image)
   if probabilities is None:
     shown = best_prediction(pred_centers, gt_boxes)
+    for track in pred_centers:
+      _polyline(image, track, PREDICTED, max(2, thick - 1))
   else:
     shown = int(np.argmax(probabilities))
-  for k, track in enumerate(pred_centers):
-    if probabilities is None or k != shown:
-      _polyline(image, track, PREDICTED, max(2, thick - 1))
+    opacities = future_opacities(probabilities)
+    # The least probable first, so that the more probable are on top where lines cross; the
+    # most probable last of all (argmax takes the first of equal probabilities).
+    order = [k for k in np.argsort(opacities, kind='stable') if k != shown] + [shown]
+    _translucent_polylines(image, pred_centers[order], opacities[order],
+                           [max(2, thick - 1)] * (len(order) - 1) + [bold_thickness(image)],
+                           PREDICTED)
   _box(image, pred_boxes[shown, -1], PREDICTED, thick)
   if probabilities is not None:
-    _polyline(image, pred_centers[shown], PREDICTED, bold_thickness(image))
     _label(image, f'{probabilities[shown]:.0%}', pred_boxes[shown, -1], PREDICTED)
   if gt_boxes is not None:
     _polyline(image, np.concatenate([_centers(obs_boxes[-1:]), _centers(gt_boxes)]), TRUTH,
@@ -228,7 +270,7 @@ def legend_entries(num_predictions: int, *, truth: bool = False, goals: bool = F
     entries.append(('ground truth', TRUTH))
   label = f'{num_predictions} prediction{"s" if num_predictions != 1 else ""}'
   if ranked and num_predictions > 1:
-    label += ' (bold: the most probable)'
+    label += ' (opacity: probability)'
   entries.append((label, PREDICTED))
   if goals:
     entries.append(('goals', 'dot'))

@@ -66,10 +66,10 @@ def test_the_most_probable_prediction_is_drawn_boldest():
   obs, gt, centers, boxes = _scenario()
 
   def width(image, track):
-    """Green pixels in the image column through the middle of a predicted track."""
+    """Drawn pixels in the image column through the middle of a predicted track."""
     x, y = np.round(centers[track, 25]).astype(int)
-    column = image[max(0, y - 15):y + 16, x]
-    return int((np.abs(column.astype(int) - visualize.PREDICTED).sum(axis=-1) < 30).sum())
+    column = image[max(0, y - 11):y + 12, x]
+    return int((np.abs(column.astype(int) - visualize.BLANK).sum(axis=-1) > 0).sum())
 
   for top in (0, 2):
     probabilities = np.full(3, 0.2)
@@ -77,10 +77,61 @@ def test_the_most_probable_prediction_is_drawn_boldest():
     image = visualize.draw(obs, centers, boxes, image_size=IMAGE_SIZE, legend=False,
                            probabilities=probabilities)
     others = [k for k in range(3) if k != top]
-    assert width(image, top) > max(width(image, k) for k in others), top
+    assert width(image, top) > max(width(image, k) for k in others) > 0, top
   plain = visualize.draw(obs, centers, boxes, image_size=IMAGE_SIZE, legend=False)
   assert width(plain, 0) == width(plain, 2)
-  assert visualize.legend_entries(3, ranked=True)[1][0] == '3 predictions (bold: the most probable)'
+
+
+def _green_shift(image: np.ndarray, point: np.ndarray) -> float:
+  """How far the pixel at ``point`` went from the blank canvas to the predictions' green (0:
+  not at all, 1: all the way)."""
+  x, y = np.round(point).astype(int)
+  blank, green = np.asarray(visualize.BLANK, float), np.asarray(visualize.PREDICTED, float)
+  return float((image[y, x] - blank) @ (green - blank) / ((green - blank) @ (green - blank)))
+
+
+def test_each_future_is_drawn_with_the_opacity_of_its_probability():
+  obs, gt, centers, boxes = _scenario()
+  probabilities = np.array([0.1, 0.6, 0.3])  # the middle future the most probable
+  image = visualize.draw(obs, centers, boxes, image_size=IMAGE_SIZE, legend=False,
+                         probabilities=probabilities)
+  # On each line (step 25: the lines 25 px apart), green in proportion to the probability
+  # over the largest.
+  shifts = [_green_shift(image, centers[k, 25]) for k in range(3)]
+  np.testing.assert_allclose(shifts, [0.1 / 0.6, 1.0, 0.3 / 0.6], atol=0.02)
+  np.testing.assert_allclose(visualize.future_opacities(probabilities), [1 / 6, 1.0, 0.5])
+  # Where the lines meet (step 1: 1 px apart), the most probable one is on top.
+  assert _green_shift(image, centers[0, 0]) > 0.98
+  # A future far less probable than the first is faint, not gone.
+  faint = visualize.draw(obs, centers, boxes, image_size=IMAGE_SIZE, legend=False,
+                         probabilities=np.array([0.001, 0.989, 0.01]))
+  assert abs(_green_shift(faint, centers[0, 25]) - visualize.FAINTEST_OPACITY) < 0.02
+  # Away from the futures the picture is as it was.
+  plain = np.empty_like(image)
+  plain[:] = visualize.BLANK
+  visualize.draw_observed(plain, obs)
+  far = np.abs(np.arange(IMAGE_SIZE[0]) - centers[1, 0, 1]) > 70  # rows beyond the fan
+  np.testing.assert_array_equal(image[far], plain[far])
+  assert visualize.legend_entries(3, ranked=True)[1][0] == '3 predictions (opacity: probability)'
+
+
+def test_equal_probabilities_give_equal_opacity():
+  obs, gt, centers, boxes = _scenario()
+  image = visualize.draw(obs, centers, boxes, image_size=IMAGE_SIZE, legend=False,
+                         probabilities=np.full(3, 1 / 3))
+  pixels = [tuple(image[y, x]) for x, y in np.round(centers[:, 25]).astype(int)]
+  assert pixels == [visualize.PREDICTED] * 3
+
+
+def test_futures_partly_or_wholly_outside_the_picture():
+  obs, gt, centers, boxes = _scenario()
+  probabilities = np.array([0.2, 0.5, 0.3])
+  draw = lambda shift, p: visualize.draw(obs, centers + shift, boxes + np.tile(shift, 2),
+                                         image_size=IMAGE_SIZE, legend=False, probabilities=p)
+  partly = draw(np.array([150.0, 0.0]), probabilities)  # past the right edge from step 25
+  assert _green_shift(partly, centers[1, 10] + [150.0, 0.0]) > 0.98
+  np.testing.assert_array_equal(draw(np.array([5000.0, 0.0]), probabilities),
+                                draw(np.array([5000.0, 0.0]), None))
 
 
 def test_goals_are_dots_at_the_goals():
