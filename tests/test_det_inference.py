@@ -95,6 +95,15 @@ def test_every_cli_refuses_k_futures_of_a_det_checkpoint_in_one_line(det_workdir
   assert err.startswith('error: ') and 'GoalNet-Det' in err and 'one future' in err
 
 
+@pytest.mark.parametrize('flag', [['--readout', 'mode'], ['--no-ttst']])
+def test_evaluate_refuses_goal_map_flags_on_a_det_checkpoint(det_workdir, tmp_path, capsys,
+                                                             flag):
+  assert evaluate.main(['--checkpoint', str(det_workdir), '--dataset', 'synthetic', '--output',
+                        str(tmp_path / 'out'), *flag]) == 2
+  err = capsys.readouterr().err.strip()
+  assert err.startswith(f'error: {flag[0]}') and 'GoalNet-Det' in err and '\n' not in err
+
+
 def test_predict_and_evaluate_a_det_checkpoint(det_workdir, det, tmp_path):
   preds = tmp_path / 'preds.json'
   assert predict.main(['--checkpoint', str(det_workdir), '--input',
