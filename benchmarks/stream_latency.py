@@ -2,8 +2,9 @@
 
 For each mode (``deterministic``: GoalNet's one future, the soft-argmax goal decoded through
 its trajectory decoder; ``k20``: GoalNet's 20 futures with TTST; ``det``: GoalNet-Det's one
-future, one U-Net pass, from ``--det-checkpoint``) and each number of active tracks, a fresh stream is fed walking pedestrians (straight
-lines across a 1920x1080 frame at 30 fps) frame by frame. The frames before the tracks cover
+future, one U-Net pass, from ``--det-checkpoint``) and each number of active tracks, a fresh
+stream is fed walking pedestrians (straight lines across a 1920x1080 frame at 30 fps) frame by
+frame. The frames before the tracks cover
 the 15 observed steps are not timed, nor is the first predicting frame (it compiles the padded
 batch size: reported as ``first_frame_s``); then ``frames`` frames are timed, each a whole
 ``update`` call (bookkeeping, resampling, the jitted prediction, the conversion back), by wall

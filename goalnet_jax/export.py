@@ -59,8 +59,8 @@ def export_predictor(checkpoint: str, *, num_samples: int | None = None, ttst: b
     ttst: goals by the test-time sampling trick (else top-k sampling without replacement).
     ttst_threshold: TTST's threshold (None: the checkpoint's dataset setting); recorded in the
       metadata as ``ttst_threshold``.
-    decode_chunk: at most this many goals per trajectory-decoder call (``inference.decode_chunk_of``:
-      gcd with K; None: all K at once).
+    decode_chunk: at most this many goals per trajectory-decoder call
+      (``inference.decode_chunk_of``: gcd with K; None: all K at once).
     platforms: ``jax.export`` platforms to lower for.
 
   Returns:

@@ -128,8 +128,8 @@ class Predictor:
     (``decode_chunk``: at most this many goals per decoder call,
     ``inference.decode_chunk_of``).
 
-    Returns ``inference.predict_fn``'s ``goals``, ``centers``, ``boxes`` and ``probabilities`` as numpy
-    arrays, the K futures of each track most probable first.
+    Returns ``inference.predict_fn``'s ``goals``, ``centers``, ``boxes`` and ``probabilities``
+    as numpy arrays, the K futures of each track most probable first.
     """
     n = len(obs_boxes)
     if seeds is not None:
@@ -175,7 +175,8 @@ class Predictor:
 
 class ExportedPredictor:
   """A file of ``goalnet_jax.export`` behind the interface of ``Predictor`` that
-  ``predict.predict_file`` and ``predict.predict_split`` use (seeded calls only; K and TTST fixed at export).
+  ``predict.predict_file`` and ``predict.predict_split`` use (seeded calls only; K and TTST
+  fixed at export).
 
   Attributes:
     function: the ``exported.ExportedPredictor``.
