@@ -360,10 +360,6 @@ def scored_method(args: argparse.Namespace, predictor, settings: dict[str, Any]
   if predictor is None:
     return ('Constant velocity', scoring.constant_velocity_batch, 1, 0,
             args.output or f'results/eval_cv_{args.split}')
-  if predictor.is_det and (args.readout != readouts.DEFAULT or args.no_ttst):
-    flag = '--no-ttst' if args.no_ttst else f'--readout {args.readout}'
-    raise EvaluationError(f'{flag}: {args.checkpoint} is {predictor.name}, whose one future '
-                          'is read from no goal map (drop the flag)')
   nll_samples = args.nll_samples
   if nll_samples and predictor.is_det:
     tqdm.tqdm.write(f'{predictor.name} predicts one future: the KDE-NLL (a density over '

@@ -84,6 +84,10 @@ class Predictor:
     self.scale = float(self.config.data.scale)
     self.image_size = tuple(int(v) for v in self.config.data.image_size)
     self.num_samples = self._num_samples(num_samples)
+    if self.is_det and (readout != readouts.DEFAULT or not ttst):
+      flag = '--no-ttst' if not ttst else f'--readout {readout}'
+      raise inference.ModelKindError(f'{flag}: {checkpoint} is {self.name}, whose one future '
+                                     'is read from no goal map (drop the flag)')
     self.ttst = ttst
     self.rel_threshold = float(self.config.data.ttst_threshold if ttst_threshold is None
                                else ttst_threshold)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import jax.numpy as jnp
@@ -66,4 +67,13 @@ def make_workdir(path: pathlib.Path, *, with_bbox: bool = True, scene: str = 'no
     checkpoints.save(mngr, 1, 'variables', item, {}, metrics={'cmse': 1.0})
     mngr.wait_until_finished()
     mngr.close()
+  return path
+
+
+def write_walker_input(path: pathlib.Path) -> pathlib.Path:
+  """A predict input file of one pedestrian walking right at 6 px a frame in a 1920x1080 frame:
+  15 boxes 50x120, the last at x1 = 984."""
+  boxes = [[900 + 6 * t, 600, 950 + 6 * t, 720] for t in range(15)]
+  path.write_text(json.dumps({'image_size': [1080, 1920],
+                              'tracks': [{'id': 'walker', 'boxes': boxes}]}))
   return path

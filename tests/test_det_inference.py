@@ -104,6 +104,14 @@ def test_evaluate_refuses_goal_map_flags_on_a_det_checkpoint(det_workdir, tmp_pa
   assert err.startswith(f'error: {flag[0]}') and 'GoalNet-Det' in err and '\n' not in err
 
 
+def test_predict_refuses_no_ttst_on_a_det_checkpoint(det_workdir, tmp_path, capsys):
+  assert predict.main(['--checkpoint', str(det_workdir), '--input',
+                       str(_tracks_file(tmp_path / 'tracks.json')), '--output',
+                       str(tmp_path / 'out.json'), '--no-ttst']) == 2
+  err = capsys.readouterr().err.strip()
+  assert err.startswith('error: --no-ttst') and 'GoalNet-Det' in err and '\n' not in err
+
+
 def test_predict_and_evaluate_a_det_checkpoint(det_workdir, det, tmp_path):
   preds = tmp_path / 'preds.json'
   assert predict.main(['--checkpoint', str(det_workdir), '--input',

@@ -8,6 +8,7 @@ import jax
 import numpy as np
 
 from goalnet_jax import checkpoints, evaluate, predict
+from tests import helpers
 from tests.conftest import REPO_ROOT
 
 RELEASED = REPO_ROOT / 'checkpoints' / 'jaad_det'
@@ -47,10 +48,7 @@ def test_one_future_below_constant_velocity_on_real_test_windows(jaad_root, tmp_
 
 
 def test_predict_cli_gives_one_future_of_probability_one(tmp_path):
-  boxes = [[900 + 6 * t, 600, 950 + 6 * t, 720] for t in range(15)]
-  tracks = tmp_path / 'tracks.json'
-  tracks.write_text(json.dumps({'image_size': [1080, 1920],
-                                'tracks': [{'id': 'walker', 'boxes': boxes}]}))
+  tracks = helpers.write_walker_input(tmp_path / 'tracks.json')
   out = tmp_path / 'preds.json'
   assert predict.main(['--checkpoint', str(RELEASED), '--input', str(tracks), '--output',
                        str(out)]) == 0

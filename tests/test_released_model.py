@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from goalnet_jax import checkpoints, evaluate, predict
+from tests import helpers
 from tests.conftest import REPO_ROOT
 
 pytestmark = pytest.mark.optimized_xla  # best of 20 with TTST on 16 real windows
@@ -43,10 +44,7 @@ def test_beats_constant_velocity_on_real_test_windows(jaad_root, tmp_path):
 
 
 def test_predict_cli_on_a_walking_track(tmp_path):
-  boxes = [[900 + 6 * t, 600, 950 + 6 * t, 720] for t in range(15)]
-  tracks = tmp_path / 'tracks.json'
-  tracks.write_text(json.dumps({'image_size': [1080, 1920],
-                                'tracks': [{'id': 'walker', 'boxes': boxes}]}))
+  tracks = helpers.write_walker_input(tmp_path / 'tracks.json')
   out = tmp_path / 'preds.json'
   assert predict.main(['--checkpoint', str(RELEASED), '--input', str(tracks), '--output',
                        str(out), '--batch-size', '8']) == 0  # the scoring test's program
@@ -58,7 +56,8 @@ def test_predict_cli_on_a_walking_track(tmp_path):
   # one shipped before and the shipped one: the best within 1 / 11 / 17 px; the shipped one's
   # x1 in 665-1652).
   final_x1 = future[:, -1, 0]
-  walked_on = boxes[-1][0] + 45 * 6
+  last_x1 = json.loads(tracks.read_text())['tracks'][0]['boxes'][-1][0]
+  walked_on = last_x1 + 45 * 6
   assert abs(final_x1[0] - walked_on) < 100, final_x1[0]
   assert np.abs(final_x1 - walked_on).min() < 50, final_x1
   assert ((final_x1 >= 0) & (future[:, -1, 2] <= 1920)).all(), future[:, -1]
