@@ -208,13 +208,16 @@ def test_every_ratio_is_a_median_of_per_round_ratios():
 
 def test_markdown_has_every_variant_the_cpu_and_where_convolutions_ran(tmp_path):
   cpuinfo = tmp_path / 'cpuinfo'
-  cpuinfo.write_text('processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu avx2 avx512f '
-                     'avx512_bf16\n\nprocessor\t: 1\nmodel name\t: Test CPU 9000\n')
+  cpuinfo.write_text('processor\t: 0\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: Test CPU 9000\n'
+                     'flags\t\t: fpu avx2 avx512f avx512_bf16\n\nprocessor\t: 1\n'
+                     'cpu family\t: 25\nmodel\t\t: 1\nmodel name\t: Test CPU 9000\n')
   cpu = machine.cpu(str(cpuinfo))
   assert cpu['name'] == 'Test CPU 9000'
+  assert (cpu['family'], cpu['model']) == (26, 2)  # the first processor's, as for the name
   assert cpu['flags'] == ['avx512_bf16', 'avx512f', 'avx2']
   assert cpu['missing_flags'] == ['amx_bf16']
-  assert machine.cpu(str(tmp_path / 'missing'))['flags'] == []
+  missing = machine.cpu(str(tmp_path / 'missing'))
+  assert missing['flags'] == [] and missing['family'] is None and missing['model'] is None
   chosen = inputs.variants(('float32', 'bfloat16'), ('float32', 'autocast'), ('auto',))
   rounds = _variant_rounds()
   meta = {'canvas': [96, 128], 'batch': 8, 'infer_batch': 1, 'num_samples': 20, 'rounds': 2,
@@ -225,8 +228,9 @@ def test_markdown_has_every_variant_the_cpu_and_where_convolutions_ran(tmp_path)
           'onednn_active': {'ours': True, 'ours_bf16': False}}
   text = compare.markdown({'meta': meta, 'rounds': rounds,
                            'summary': compare.summarize(rounds, ('train', 'ttst'))})
-  assert ('CPU: Test CPU 9000, 2 cores; has avx512_bf16 avx512f avx2, lacks amx_bf16. jax x, '
-          'oneDNN 3.9.1 (ours: ours on oneDNN, ours_bf16 on XLA); torch y (oneDNN 3.12.0).') in text
+  assert ('CPU: Test CPU 9000 (family 26, model 2), 2 cores; has avx512_bf16 avx512f avx2, '
+          'lacks amx_bf16. jax x, oneDNN 3.9.1 (ours: ours on oneDNN, ours_bf16 on XLA); '
+          'torch y (oneDNN 3.12.0).') in text
   assert ('| train step, batch 8 | samples/s | 5 | 2.5 | 2x | 2-2 | 2x | ours float32, convs '
           'auto / theirs float32 |') in text
   assert ('| train step, batch 8 | samples/s | 9 | 2.5 | 4.5x | 3-6 | 4.5x | ours bfloat16, '
@@ -236,6 +240,62 @@ def test_markdown_has_every_variant_the_cpu_and_where_convolutions_ran(tmp_path)
           'load) |') in text
   assert '| theirs autocast bf16 | 6 | 4-8 | torch (oneDNN 3.12.0) |' in text
   assert text.count('TTST: k-means') == 2  # theirs float32 and theirs autocast
+
+
+def test_goalnet_det_trains_only_and_needs_their_model_det(tmp_path, capsys):
+  repo = str(_authors_checkout(tmp_path))
+  assert cli.main(['--authors-repo', repo, '--module', 'det']) == 2
+  assert 'no model_det/model.py under' in capsys.readouterr().err
+  (tmp_path / 'model_det').mkdir()
+  (tmp_path / 'model_det' / 'model.py').write_text('')
+  assert cli.main(['--authors-repo', repo, '--module', 'det', '--cases', 'train,ttst']) == 2
+  assert ("--cases: unknown ['ttst'], expected some of ['train'] (GoalNet-Det predicts one "
+          'future: no TTST)') in capsys.readouterr().err
+  assert cli.parse_args(['--authors-repo', repo, '--module', 'det']).cases == ('train',)
+  assert cli.parse_args(['--authors-repo', repo]).cases == ('train', 'ttst')
+
+
+def test_the_module_reaches_both_workers_and_the_report(tmp_path, monkeypatch):
+  seen = []
+
+  def fake_side(side, spec, python, env):
+    seen.append((side, spec['module'], spec['cases']))
+    result = dict(_round(4.0, 2.0, 1.0, 1.0)[side], process_wall_s=1.0)
+    result.pop('ttst')
+    if side == 'ours':
+      result.update(flax='z', dtype=spec['dtype'], convs='auto', onednn=True,
+                    onednn_version='3.2.0')
+    return result
+
+  monkeypatch.setattr(compare, 'run_side', fake_side)
+  monkeypatch.setattr(machine, 'busy_cores', lambda: 0.0)
+  (tmp_path / 'model_det').mkdir()
+  (tmp_path / 'model_det' / 'model.py').write_text('')
+  argv = ['--authors-repo', str(tmp_path), '--module', 'det', '--canvas', '96x64', '--rounds',
+          '1', '--ours', 'float32', '--theirs', 'float32']
+  result = compare.compare(cli.parse_args(argv), {}, argv)
+  assert seen == [('ours', 'det', ['train']), ('theirs', 'det', ['train'])]
+  assert result['meta']['module'] == 'det'
+  assert compare.markdown(result).startswith(
+      "# Ours vs the authors' PyTorch code, GoalNet-Det, 96x64")
+
+
+def test_our_worker_trains_the_module_it_is_given(monkeypatch):
+  from benchmarks import run
+  from benchmarks.vs_authors import ours
+  trained = []
+
+  def fake_train_case(module, scale_name, batch, *, dtype, iters):
+    trained.append((module, scale_name, batch, dtype, iters))
+    return {'times_s': [1.0], 'median_s': 1.0, 'cpu_s': 1.0, 'compile_s': 1.0,
+            'samples_per_s': batch / 1.0, 'gflops': 1.0}
+
+  monkeypatch.setattr(run, 'select_cpu_convs', lambda *args: None)
+  monkeypatch.setattr(cases, 'train_case', fake_train_case)
+  spec = {'scale_name': 'tiny', 'cases': ['train'], 'batch': 2, 'steps': 3}
+  ours.ours_worker(dict(spec, module='det'))
+  ours.ours_worker(spec)  # a spec from before --module: the trajectory module
+  assert trained == [('det', 'tiny', 2, 'float32', 3), ('trajectory', 'tiny', 2, 'float32', 3)]
 
 
 def test_the_run_alternates_every_variant_and_gives_each_its_settings(tmp_path, monkeypatch):
@@ -276,7 +336,7 @@ def test_the_run_alternates_every_variant_and_gives_each_its_settings(tmp_path, 
                                    'ours_bf16_xla': False}
   assert (meta['onednn'], meta['torch_onednn'], meta['jax'], meta['torch']) == (
       '3.9.1', '3.12.0', 'x', 'y')
-  assert set(meta['cpu']) == {'name', 'flags', 'missing_flags', 'cores'}
+  assert set(meta['cpu']) == {'name', 'family', 'model', 'flags', 'missing_flags', 'cores'}
   ratios = result['summary']['train']['ratios']
   assert {k: v['speed_ratio']['median'] for k, v in ratios.items()} == {
       'ours/theirs': 2, 'ours_bf16/theirs_autocast': 2, 'ours_bf16/theirs': 4,

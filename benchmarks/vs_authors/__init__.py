@@ -13,6 +13,11 @@ machine and in the same run:
   distance maps cut from their template by their ``get_patch`` + 6 scene channels (a fixed
   random softmax over 6 channels standing in for their feature module's output, which is not
   part of the trajectory module; 1% more FLOPs in their first convolution).
+* ``train`` with ``--module det``: one optimizer step of GoalNet-Det (SPEC §4b: the max-pool
+  encoder and one decoder, one BCE term x1000). Ours is ``benchmarks.cases.train_case('det',
+  ...)``; theirs is the inner step of their ``model_det/train.py`` ``train`` on their
+  ``model_det`` ``GoalNetTorch``, built and fed as for the trajectory module. GoalNet-Det
+  predicts one future per track, so it has no ``ttst`` case.
 * ``ttst``: prediction of K=20 futures per track with the test-time sampling trick. Ours is
   ``benchmarks.cases.inference_case('trajectory', ..., ttst=True)`` (``goalnet_jax.predict``);
   theirs is the body of their ``model/test.py`` ``evaluate_byscene`` for one batch: encoder,

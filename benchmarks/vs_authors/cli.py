@@ -10,8 +10,8 @@ import sys
 
 import benchmarks.vs_authors
 from benchmarks.vs_authors import compare, machine
-from benchmarks.vs_authors.inputs import (CASES, CONV_ROUTES, DEFAULT_OUT, OUR_DTYPES, SIDES,
-                                         THEIR_DTYPES, BenchmarkError)
+from benchmarks.vs_authors.inputs import (AUTHORS_PACKAGES, CONV_ROUTES, DEFAULT_OUT, MODULES,
+                                         OUR_DTYPES, SIDES, THEIR_DTYPES, BenchmarkError)
 
 
 def _choices(option: str, text: str, allowed: tuple[str, ...]) -> tuple[str, ...]:
@@ -27,7 +27,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
   parser = argparse.ArgumentParser(prog='python -m benchmarks.vs_authors',
                                    description=benchmarks.vs_authors.__doc__.split('\n\n')[0])
   parser.add_argument('--authors-repo', type=pathlib.Path,
-                      help="checkout of the authors' GoalNet repository (has model/model.py)")
+                      help="checkout of the authors' GoalNet repository (has model/model.py and "
+                           'model_det/model.py)')
   parser.add_argument('--authors-python', default=sys.executable,
                       help='interpreter with torch for their side (default: this one)')
   parser.add_argument('--canvas', default='480x288',
@@ -45,8 +46,12 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
   parser.add_argument('--num-samples', type=int, default=20, help='K futures per track')
   parser.add_argument('--threads', type=int, default=os.cpu_count() or 1,
                       help='torch.set_num_threads for their side (default: every core)')
-  parser.add_argument('--cases', default=','.join(CASES),
-                      help=f'comma-separated subset of {",".join(CASES)}')
+  parser.add_argument('--module', default='trajectory', choices=tuple(MODULES),
+                      help="GoalNet's trajectory module (their model/) or GoalNet-Det (their "
+                           'model_det/, train only)')
+  parser.add_argument('--cases', default=None,
+                      help='comma-separated subset of train,ttst (default: every case of the '
+                           'module; GoalNet-Det has train only)')
   parser.add_argument('--ours', default=','.join(OUR_DTYPES),
                       help='our variants, model dtypes: comma-separated subset of '
                            f'{",".join(OUR_DTYPES)} (default: both; "" for none)')
@@ -65,10 +70,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
   args = parser.parse_args(argv)
   if args.worker:
     return args
-  args.cases = tuple(c for c in args.cases.split(',') if c)
-  bad = [c for c in args.cases if c not in CASES]
+  cases = MODULES[args.module]
+  args.cases = cases if args.cases is None else tuple(c for c in args.cases.split(',') if c)
+  bad = [c for c in args.cases if c not in cases]
   if bad or not args.cases:
-    raise BenchmarkError(f'--cases: unknown {bad}, expected some of {list(CASES)}')
+    raise BenchmarkError(f'--cases: unknown {bad}, expected some of {list(cases)}'
+                         + (' (GoalNet-Det predicts one future: no TTST)'
+                            if args.module == 'det' and 'ttst' in bad else ''))
   args.ours = _choices('--ours', args.ours, OUR_DTYPES)
   args.theirs = _choices('--theirs', args.theirs, THEIR_DTYPES)
   args.convs = _choices('--convs', args.convs, CONV_ROUTES)
@@ -83,8 +91,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     raise BenchmarkError('--num-samples must be >= 2 (TTST: 1 soft-argmax goal + k-means)')
   if args.authors_repo is None:
     raise BenchmarkError("--authors-repo is required (a checkout of the authors' GoalNet)")
-  if not (args.authors_repo / 'model' / 'model.py').is_file():
-    raise BenchmarkError(f'--authors-repo: no model/model.py under {args.authors_repo}')
+  package = AUTHORS_PACKAGES[args.module]
+  if not (args.authors_repo / package / 'model.py').is_file():
+    raise BenchmarkError(f'--authors-repo: no {package}/model.py under {args.authors_repo}')
   return args
 
 

@@ -20,6 +20,9 @@ from benchmarks.vs_authors import machine
 from benchmarks.vs_authors.inputs import (AUTHORS_KMEANS_ITERS, REPO_ROOT, BenchmarkError, Variant,
                                          ratio_pairs, resolve_canvas, variants, write_inputs)
 
+MODEL_NAMES = {'trajectory': 'trajectory module', 'det': 'GoalNet-Det'}
+
+
 def run_side(side: str, spec: dict[str, Any], python: str, env: dict[str, str]) -> dict[str, Any]:
   """One worker process; its JSON (the last stdout line)."""
   command = [python, '-m', 'benchmarks.vs_authors', '--worker', side, '--spec', json.dumps(spec)]
@@ -108,7 +111,9 @@ def _cpu_line(meta: dict[str, Any]) -> str:
                                 for n, on in meta.get('onednn_active', {}).items()) + ')')
   if meta.get('torch'):
     versions.append(f'torch {meta["torch"]} (oneDNN {meta.get("torch_onednn")})')
-  return (f'CPU: {cpu["name"]}, {cpu["cores"]} cores; has {has}{lacks}. '
+  numbers = (f' (family {cpu["family"]}, model {cpu["model"]})'
+             if cpu.get('family') is not None else '')
+  return (f'CPU: {cpu["name"]}{numbers}, {cpu["cores"]} cores; has {has}{lacks}. '
           + '; '.join(versions) + ('.' if versions else '') + '\n\n')
 
 
@@ -131,7 +136,8 @@ def markdown(result: dict[str, Any]) -> str:
                    f'{r["speed_ratio"]["min"]:.3g}-{r["speed_ratio"]["max"]:.3g}',
                    f'{r["cpu_ratio"]["median"]:.3g}x',
                    f'{label(r["ours"])} / {label(r["theirs"])}'])
-  text = [f'# Ours vs the authors\' PyTorch code, trajectory module, {width}x{height}\n',
+  model = MODEL_NAMES[meta.get('module', 'trajectory')]
+  text = [f'# Ours vs the authors\' PyTorch code, {model}, {width}x{height}\n',
           f'\n**Warning: {meta["busy_warning"]}.**\n\n' if meta.get('busy_warning') else '\n',
           _cpu_line(meta)]
   if rows:
@@ -209,7 +215,7 @@ def compare(args: argparse.Namespace, env: dict[str, str], argv: list[str]) -> d
     spec = {'scale_name': scale_name, 'scale': scale, 'canvas': list(canvas),
             'batch': args.batch, 'infer_batch': args.infer_batch, 'steps': args.steps,
             'infer_iters': args.infer_iters, 'num_samples': args.num_samples,
-            'threads': args.threads, 'cases': list(args.cases),
+            'threads': args.threads, 'module': args.module, 'cases': list(args.cases),
             'authors_repo': str(args.authors_repo.resolve()),
             'inputs': write_inputs(pathlib.Path(folder), scale, args.batch, args.infer_batch)}
     pythons = {'ours': sys.executable, 'theirs': args.authors_python}
@@ -236,7 +242,8 @@ def compare(args: argparse.Namespace, env: dict[str, str], argv: list[str]) -> d
   meta = {
       'command': 'python -m benchmarks.vs_authors ' + ' '.join(shlex.quote(a) for a in argv),
       'date_utc': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
-      'canvas': list(canvas), 'scale': scale, 'scale_name': scale_name, 'batch': args.batch,
+      'module': args.module, 'canvas': list(canvas), 'scale': scale, 'scale_name': scale_name,
+      'batch': args.batch,
       'infer_batch': args.infer_batch, 'num_samples': args.num_samples, 'rounds': args.rounds,
       'steps': args.steps, 'infer_iters': args.infer_iters, 'threads': args.threads,
       'nproc': os.cpu_count(), 'processor': platform.processor() or platform.machine(),

@@ -11,6 +11,10 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[2]
 DEFAULT_OUT = REPO_ROOT / 'benchmarks' / 'results' / 'vs_authors'
 SIDES = ('ours', 'theirs')
 CASES = ('train', 'ttst')
+# The models both sides have: GoalNet's trajectory module (their model/) and GoalNet-Det (their
+# model_det/, SPEC §4b), with the cases each has (GoalNet-Det predicts one future: no TTST).
+MODULES = {'trajectory': CASES, 'det': ('train',)}
+AUTHORS_PACKAGES = {'trajectory': 'model', 'det': 'model_det'}
 # The variants of each side: our model dtype (config model.dtype) and their float32 or their
 # code under torch.autocast('cpu', dtype=torch.bfloat16); our convolution paths ($GOALNET_CONV,
 # goalnet_jax.onednn_conv.ROUTES, not imported here: the torch side has no JAX).

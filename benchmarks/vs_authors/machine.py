@@ -15,20 +15,26 @@ CPU_FLAGS = ('amx_bf16', 'avx512_bf16', 'avx512f', 'avx2')
 
 
 def cpu(cpuinfo_path: str = '/proc/cpuinfo') -> dict[str, object]:
-  """The CPU's model name, which of ``CPU_FLAGS`` it has and its core count (from
-  /proc/cpuinfo; name 'unknown' and no flags where it cannot be read)."""
-  name, flags = 'unknown', set()
+  """The CPU's model name, family and model numbers (a virtual machine often names only the
+  vendor, "AMD EPYC", and the numbers tell its generation), which of ``CPU_FLAGS`` it has and
+  its core count (from /proc/cpuinfo; name 'unknown', no numbers and no flags where it cannot
+  be read)."""
+  name, flags, numbers = 'unknown', set(), {}
   try:
     with open(cpuinfo_path) as f:
       for line in f:
         key, _, value = line.partition(':')
-        if key.strip() == 'model name' and name == 'unknown':
+        key = key.strip()
+        if key == 'model name' and name == 'unknown':
           name = value.strip()
-        elif key.strip() == 'flags' and not flags:
+        elif key in ('cpu family', 'model') and key not in numbers and value.strip().isdigit():
+          numbers[key] = int(value)
+        elif key == 'flags' and not flags:
           flags = set(value.split())
   except OSError:
     pass
-  return {'name': name, 'flags': [f for f in CPU_FLAGS if f in flags],
+  return {'name': name, 'family': numbers.get('cpu family'), 'model': numbers.get('model'),
+          'flags': [f for f in CPU_FLAGS if f in flags],
           'missing_flags': [f for f in CPU_FLAGS if f not in flags], 'cores': os.cpu_count()}
 
 def busy_cores(interval_s: float = 1.0, stat_path: str = '/proc/stat') -> float:

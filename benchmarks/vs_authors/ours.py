@@ -1,6 +1,6 @@
-"""Our side, in a fresh process of this interpreter: both cases through ``benchmarks.cases``, in
-the model dtype ``spec['dtype']`` (float32 or bfloat16), the convolutions on the path
-``$GOALNET_CONV`` that the parent set for this variant."""
+"""Our side, in a fresh process of this interpreter: the cases of ``spec['module']`` through
+``benchmarks.cases``, in the model dtype ``spec['dtype']`` (float32 or bfloat16), the
+convolutions on the path ``$GOALNET_CONV`` that the parent set for this variant."""
 
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
       'dtype': dtype, 'convs': onednn_conv.requested_route(), 'onednn': onednn,
       'onednn_version': onednn_conv.version() if onednn_conv.active() else None}
   if 'train' in spec['cases']:
-    entry = cases.train_case('trajectory', spec['scale_name'], spec['batch'], dtype=dtype,
-                             iters=spec['steps'])
+    entry = cases.train_case(spec.get('module', 'trajectory'), spec['scale_name'],
+                             spec['batch'], dtype=dtype, iters=spec['steps'])
     out['train'] = {key: entry[key] for key in ('times_s', 'median_s', 'cpu_s', 'compile_s',
                                                 'samples_per_s', 'gflops')}
   if 'ttst' in spec['cases']:

@@ -4,6 +4,7 @@ only."""
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import re
 import platform
@@ -61,8 +62,11 @@ def import_authors(repo: str) -> tuple[types.SimpleNamespace, list[str]]:
   from utils import preprocessing
   with open(os.path.join(repo, 'config', 'jaad.yaml')) as f:
     params = yaml.safe_load(f)
-  return types.SimpleNamespace(torch=torch, model=authors_model, kmeans=authors_kmeans,
-                               pre=preprocessing, params=params), stand_ins
+  # GoalNet-Det's package only where the checkout has it (older ones do not).
+  det_model = (importlib.import_module('model_det.model')
+               if os.path.isfile(os.path.join(repo, 'model_det', 'model.py')) else None)
+  return types.SimpleNamespace(torch=torch, model=authors_model, det_model=det_model,
+                               kmeans=authors_kmeans, pre=preprocessing, params=params), stand_ins
 
 
 def _authors_net(authors: types.SimpleNamespace) -> Any:
@@ -73,6 +77,16 @@ def _authors_net(authors: types.SimpleNamespace) -> Any:
       obs_len=OBS_LEN, pred_len=PRED_LEN, segmentation_model=None, feature_extract=False,
       feature_classes=p['feature_classes'], encoder_channels=p['encoder_channels'],
       decoder_channels=p['decoder_channels'], waypoints=len(p['waypoints']))
+
+
+def _authors_det_net(authors: types.SimpleNamespace) -> Any:
+  """Their GoalNet-Det ``GoalNetTorch`` (``model_det/model.py``) from config/jaad.yaml, as
+  their ``train_JAAD-det.py`` builds it, minus the feature module (as ``_authors_net``)."""
+  p = authors.params
+  return authors.det_model.GoalNetTorch(
+      obs_len=OBS_LEN, pred_len=PRED_LEN, segmentation_model=None, feature_extract=False,
+      feature_classes=p['feature_classes'], encoder_channels=p['encoder_channels'],
+      decoder_channels=p['decoder_channels'])
 
 
 def _scene(authors: types.SimpleNamespace, canvas: tuple[int, int]) -> Any:
@@ -120,12 +134,28 @@ def _timed(fn: Callable[[], Any], warmup: int, iters: int) -> tuple[list[float],
   return times, cpu_times, outs
 
 
+def _trajectory_loss(authors: types.SimpleNamespace, net: Any, criterion: Any, features: Any,
+                     gt_waypoint_map: Any, gt_future_map: Any) -> Any:
+  """Their ``train_byscene`` loss: the goal decoder, the trajectory decoder teacher-forced with
+  the ground-truth waypoint maps and their average-pooled copies, both BCE terms x loss_scale."""
+  torch, scale = authors.torch, authors.params['loss_scale']
+  pred_goal_map = net.pred_goal(features)
+  goals = _goal_pyramid(authors, gt_waypoint_map, len(features))
+  pred_traj_map = net.pred_traj([torch.cat([f, g], dim=1) for f, g in zip(features, goals)])
+  return (criterion(pred_goal_map, gt_future_map) * scale
+          + criterion(pred_traj_map, gt_future_map) * scale)
+
+
 def authors_train(authors: types.SimpleNamespace, spec: dict[str, Any], centers: Any
                   ) -> dict[str, Any]:
-  """Their ``train_byscene`` inner step (no gradient accumulation: one batch of ``batch``)."""
+  """Their ``train_byscene`` inner step (no gradient accumulation: one batch of ``batch``), or
+  for ``spec['module'] == 'det'`` the inner step of their ``model_det/train.py`` ``train``."""
   import numpy as np
   torch, p, canvas = authors.torch, authors.params, tuple(spec['canvas'])
-  net = _authors_net(authors)
+  det = spec.get('module', 'trajectory') == 'det'
+  if det and authors.det_model is None:
+    raise RuntimeError('the authors\' checkout has no model_det/model.py (GoalNet-Det)')
+  net = _authors_det_net(authors) if det else _authors_net(authors)
   net.train()
   optimizer = torch.optim.Adam(net.parameters(), lr=p['learning_rate'])
   criterion = torch.nn.BCEWithLogitsLoss()
@@ -142,18 +172,18 @@ def authors_train(authors: types.SimpleNamespace, spec: dict[str, Any], centers:
     gt_future = trajectory[:, OBS_LEN:]
     gt_future_map = _maps(authors, gt_template, gt_future, PRED_LEN, canvas)
     gt_waypoints = gt_future[:, p['waypoints']]
-    gt_waypoint_map = _maps(authors, input_template, gt_waypoints, gt_waypoints.shape[1], canvas)
+    gt_waypoint_map = None if det else _maps(authors, input_template, gt_waypoints,
+                                             gt_waypoints.shape[1], canvas)
     img_map = scene.expand(observed_map.shape[0], -1, -1, -1)
     feature_input = torch.cat([img_map, observed_map], dim=1)
     heatmaps_s = time.perf_counter() - start
     with _autocast(authors, spec):  # forward and loss; backward outside, as PyTorch advises
       features = net.pred_features(feature_input)
-      pred_goal_map = net.pred_goal(features)
-      goals = _goal_pyramid(authors, gt_waypoint_map, len(features))
-      traj_input = [torch.cat([f, g], dim=1) for f, g in zip(features, goals)]
-      pred_traj_map = net.pred_traj(traj_input)
-      loss = (criterion(pred_goal_map, gt_future_map) * p['loss_scale']
-              + criterion(pred_traj_map, gt_future_map) * p['loss_scale'])
+      if det:  # one decoder on the encoder's features, one loss term
+        loss = criterion(net.pred_traj(features), gt_future_map) * p['loss_scale']
+      else:
+        loss = _trajectory_loss(authors, net, criterion, features, gt_waypoint_map,
+                                gt_future_map)
     optimizer.zero_grad()
     loss.backward()
     optimizer.step()
