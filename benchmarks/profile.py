@@ -247,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     print('error: --batch and --calls must be >= 1', file=sys.stderr)
     return 2
   from benchmarks import run
-  run.select_cpu_convs(args.cpu_convs)
+  run.select_cpu_convs(args.cpu_convs, training=args.case == 'train')
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   fn, call_args, carry = build_case(args)

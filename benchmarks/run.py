@@ -184,15 +184,18 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
   return args
 
 
-def select_cpu_convs(library: str | None, scales: tuple[str, ...] = ()) -> None:
+def select_cpu_convs(library: str | None, scales: tuple[str, ...] = (),
+                     training: bool = False) -> None:
   """Sets XLA:CPU's convolution library in XLA_FLAGS if no backend started yet: ``library`` if
-  given, else the package default for the largest canvas of ``scales``."""
+  given, else the package default for the largest canvas of ``scales``; with ``training``, the
+  fusions ``goalnet_jax.train`` runs with (for the whole process: what else it times, it times
+  with those)."""
   if library is None:
     canvases = [geometry.padded_size(*geometry.JAAD_IMAGE_SIZE, cases.SCALES[s]) for s in scales]
-    xla_defaults.apply(max(canvases, key=lambda c: c[0] * c[1]) if canvases else None)
+    xla_defaults.apply(max(canvases, key=lambda c: c[0] * c[1]) if canvases else None, training)
   elif not xla_defaults.backend_started():
-    os.environ['XLA_FLAGS'] = xla_defaults.with_default(os.environ.get('XLA_FLAGS', ''),
-                                                        CPU_CONVS_FLAGS[library])
+    flag = CPU_CONVS_FLAGS[library] + (xla_defaults.TRAINING_FUSIONS if training else '')
+    os.environ['XLA_FLAGS'] = xla_defaults.with_default(os.environ.get('XLA_FLAGS', ''), flag)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -203,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f'error: {e}', file=sys.stderr)
     return 2
   planned = plan(args.quick, args.sections, args.modules, args.scales, args.batches)
-  select_cpu_convs(args.cpu_convs, planned['train_scales'] + planned['infer_scales'])
+  select_cpu_convs(args.cpu_convs, planned['train_scales'] + planned['infer_scales'],
+                   training='train' in planned['sections'])
   results = run(args, argv)
   json_path, markdown_path = report.write_results(args.out, results, report.markdown(results))
   print(f'wrote {json_path} and {markdown_path}')

@@ -375,8 +375,9 @@ def main(argv: list[str], flag_values=None) -> int:
     workdir = pathlib.Path(flags_.workdir or f'workdir/{config.data.name}')
     if workdir.exists() and not workdir.is_dir():
       raise TrainingError(f'--workdir {workdir}: is a file, not a folder')
-    # Before anything starts JAX's backend: the CPU convolutions for this canvas.
-    xla_defaults.apply(checkpoints.canvas_size(config))
+    # Before anything starts JAX's backend: the CPU convolutions for this canvas, and the
+    # fusions for training.
+    xla_defaults.apply(checkpoints.canvas_size(config), training=True)
     parallel.initialize_distributed(flags_.coordinator_address, flags_.num_processes,
                                     flags_.process_id)
     config_checks.check_devices(config, jax.device_count())

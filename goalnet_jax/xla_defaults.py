@@ -13,7 +13,17 @@ canvas        scale            train step (Eigen)     TTST prediction (Eigen)
 288x480       0.25 (paper)     1.31x                  1.42x
 ============  ===============  =====================  ============================
 
-The demo's 32x64 (1/34) is smaller than 64x64. Importing ``goalnet_jax`` changes no flag (nor
+The demo's 32x64 (1/34) is smaller than 64x64.
+
+A training process also turns off XLA's YNNPACK reduction fusions (on by default in jax 0.10):
+they take LayerNorm's channel sums out of XLA's own loop fusions, and XLA then writes each of
+their broadcast operands to memory first (``wrapped_broadcast`` passes over the 8x96x128x32
+maps). Without them the train step ran 1.04-1.10x at 96x128, 1.05x for GoalNet-Det and
+1.06-1.29x at 288x480; TTST prediction, whose k-means reduces over thousands of samples, ran
+0.78x at 32x64 and 0.95x at 96x128 without them (1.07x at 288x480), so prediction keeps them
+(docs/performance.md, "YNNPACK reductions").
+
+Importing ``goalnet_jax`` changes no flag (nor
 anything else in ``os.environ``); the entry points that know their canvas before their first
 computation call ``apply(canvas)``: training (from its config), loading a model for inference
 (``checkpoints.load_for_inference``, used by ``evaluate``, ``predict``, ``stream`` and
@@ -37,6 +47,8 @@ from typing import Sequence
 CONVOLUTION_FLAG = '--xla_cpu_experimental_ynn_fusion_type'
 EIGEN_CONVOLUTIONS = f'{CONVOLUTION_FLAG}=-individual_convolution'
 YNNPACK_CONVOLUTIONS = f'{CONVOLUTION_FLAG}=+individual_convolution'
+# Appended to either for a training process: no YNNPACK reduction fusions.
+TRAINING_FUSIONS = ',-reduce'
 # Canvases of at least this many pixels use Eigen convolutions: between 64x64 (4,096;
 # YNNPACK faster) and 1/16's 96x128 (12,288; Eigen faster).
 EIGEN_MIN_PIXELS = 8192
@@ -49,11 +61,14 @@ def flag_name(flag: str) -> str:
   return flag.split('=', 1)[0]
 
 
-def convolution_flag(canvas: Sequence[int] | None = None) -> str:
-  """The faster convolution library's flag for a ``(height, width)`` canvas (None: large)."""
+def convolution_flag(canvas: Sequence[int] | None = None, training: bool = False) -> str:
+  """The faster convolution library's flag for a ``(height, width)`` canvas (None: large),
+  without YNNPACK's reduction fusions when ``training``."""
   if canvas is not None and canvas[0] * canvas[1] < EIGEN_MIN_PIXELS:
-    return YNNPACK_CONVOLUTIONS
-  return EIGEN_CONVOLUTIONS
+    library = YNNPACK_CONVOLUTIONS
+  else:
+    library = EIGEN_CONVOLUTIONS
+  return library + TRAINING_FUSIONS if training else library
 
 
 def with_default(xla_flags: str, default: str, user_flags: str = '') -> str:
@@ -73,9 +88,9 @@ def backend_started() -> bool:
   return started is not None and started()
 
 
-def apply(canvas: Sequence[int] | None = None) -> None:
-  """Sets the convolution library for ``canvas`` in ``os.environ['XLA_FLAGS']`` if no backend
-  has started yet (the user's own choice stands)."""
+def apply(canvas: Sequence[int] | None = None, training: bool = False) -> None:
+  """Sets the convolution library for ``canvas`` (and, ``training``, no YNNPACK reductions) in
+  ``os.environ['XLA_FLAGS']`` if no backend has started yet (the user's own choice stands)."""
   if not backend_started():
     os.environ['XLA_FLAGS'] = with_default(os.environ.get('XLA_FLAGS', ''),
-                                           convolution_flag(canvas), USER_XLA_FLAGS)
+                                           convolution_flag(canvas, training), USER_XLA_FLAGS)

@@ -290,12 +290,15 @@ def test_our_worker_trains_the_module_it_is_given(monkeypatch):
     return {'times_s': [1.0], 'median_s': 1.0, 'cpu_s': 1.0, 'compile_s': 1.0,
             'samples_per_s': batch / 1.0, 'gflops': 1.0}
 
-  monkeypatch.setattr(run, 'select_cpu_convs', lambda *args: None)
+  selected = []
+  monkeypatch.setattr(run, 'select_cpu_convs',
+                      lambda library, scales, training: selected.append(training))
   monkeypatch.setattr(cases, 'train_case', fake_train_case)
   spec = {'scale_name': 'tiny', 'cases': ['train'], 'batch': 2, 'steps': 3}
   ours.ours_worker(dict(spec, module='det'))
   ours.ours_worker(spec)  # a spec from before --module: the trajectory module
   assert trained == [('det', 'tiny', 2, 'float32', 3), ('trajectory', 'tiny', 2, 'float32', 3)]
+  assert selected == [True, True]  # a training worker: goalnet_jax.train's XLA fusions
 
 
 def test_the_run_alternates_every_variant_and_gives_each_its_settings(tmp_path, monkeypatch):
@@ -303,7 +306,7 @@ def test_the_run_alternates_every_variant_and_gives_each_its_settings(tmp_path, 
 
   def fake_side(side, spec, python, env):
     calls.append((side, spec.get('dtype'), spec.get('autocast'), env.get('GOALNET_CONV'),
-                  python))
+                  python, tuple(spec['cases'])))
     rate = {'ours': 4.0, 'theirs': 2.0}[side] * (2 if spec.get('dtype') == 'bfloat16'
                                                  or spec.get('autocast') else 1)
     result = dict(_round(rate, rate, 1.0, 1.0)[side], process_wall_s=1.0)
@@ -326,7 +329,11 @@ def test_the_run_alternates_every_variant_and_gives_each_its_settings(tmp_path, 
            ('theirs', None, False, None, 'torch-py'),
            ('ours', 'float32', None, 'xla', sys.executable),
            ('ours', 'bfloat16', None, 'xla', sys.executable)]
-  assert [c[:3] + (c[3] if c[0] == 'ours' else None, c[4]) for c in calls] == first + first[::-1]
+  # Ours: a worker per case (a training worker runs with other XLA fusions); theirs: one.
+  per_case = lambda variants: [v + (cases,) for v in variants for cases in (
+      [('train',), ('ttst',)] if v[0] == 'ours' else [('train', 'ttst')])]
+  assert ([c[:3] + (c[3] if c[0] == 'ours' else None,) + c[4:] for c in calls]
+          == per_case(first) + per_case(first[::-1]))
   assert all(c[3] == 'onednn' for c in calls if c[0] == 'theirs')  # theirs: the env as it was
   names = ['ours', 'theirs_autocast', 'ours_bf16', 'theirs', 'ours_xla', 'ours_bf16_xla']
   assert result['rounds'][0]['order'] == names and result['rounds'][1]['order'] == names[::-1]

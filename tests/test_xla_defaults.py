@@ -52,6 +52,57 @@ def test_apply_sets_the_flag_for_the_canvas(monkeypatch):
   assert os.environ['XLA_FLAGS'] == YNNPACK
 
 
+def test_a_training_process_also_turns_off_ynnpack_reductions(monkeypatch):
+  assert xla_defaults.convolution_flag((96, 128), training=True) == f'{EIGEN},-reduce'
+  assert xla_defaults.convolution_flag((64, 64), training=True) == f'{YNNPACK},-reduce'
+  monkeypatch.setattr(xla_defaults, 'backend_started', lambda: False)
+  monkeypatch.setattr(xla_defaults, 'USER_XLA_FLAGS', '')
+  monkeypatch.setenv('XLA_FLAGS', EIGEN)  # an inference default set earlier in the process
+  xla_defaults.apply((96, 128), training=True)
+  assert os.environ['XLA_FLAGS'] == f'{EIGEN},-reduce'
+  monkeypatch.setattr(xla_defaults, 'USER_XLA_FLAGS', YNNPACK)  # the user's choice stands
+  monkeypatch.setenv('XLA_FLAGS', YNNPACK)
+  xla_defaults.apply((96, 128), training=True)
+  assert os.environ['XLA_FLAGS'] == YNNPACK
+
+
+def test_the_training_flag_leaves_no_ynnpack_reduction_in_a_layer_norm():
+  # In a process of its own (XLA reads XLA_FLAGS once): XLA takes the value, and LayerNorm's
+  # channel sums over a 96x128 map stay in XLA's own fusions.
+  code = textwrap.dedent('''
+      import jax, jax.numpy as jnp
+      def norm(x):
+        mean = jnp.mean(x, axis=-1, keepdims=True)
+        return (x - mean) * jax.lax.rsqrt(jnp.var(x, axis=-1, keepdims=True) + 1e-6)
+      hlo = jax.jit(norm).lower(jnp.zeros((2, 96, 128, 32))).compile().as_text()
+      print(hlo.count('__ynn_fusion'))
+  ''')
+  env = dict(os.environ, XLA_FLAGS=xla_defaults.convolution_flag((96, 128), training=True))
+  out = subprocess.run([sys.executable, '-c', code], cwd=REPO_ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+  assert out.returncode == 0, out.stderr[-3000:]
+  assert out.stdout.split()[-1] == '0', out.stdout
+
+
+def test_train_sets_the_training_flags_for_its_canvas(tmp_path, monkeypatch):
+  from absl import flags
+  from goalnet_jax import train
+  applied = []
+  monkeypatch.setattr(xla_defaults, 'apply',
+                      lambda canvas=None, training=False: applied.append((canvas, training)))
+
+  def stop(config, workdir):
+    raise train.TrainingError('stopped after the flags were set')
+
+  monkeypatch.setattr(train, 'run', stop)
+  flag_values = flags.FlagValues()
+  argv = ['train', '--config', 'configs/jaad_cpu.py', '--workdir', str(tmp_path / 'run')]
+  train.define_flags(flag_values, argv)
+  train.parse_flags(argv, flag_values)
+  assert train.main([], flag_values) == 2
+  assert applied == [((96, 128), True)]
+
+
 def test_apply_leaves_the_flags_alone_once_a_backend_started(monkeypatch):
   import jax
   jax.numpy.zeros(1).block_until_ready()  # starts the backend (if no test did before)

@@ -153,7 +153,10 @@ def markdown(result: dict[str, Any]) -> str:
   theirs = last[theirs_names[0]] if theirs_names else None
   sides = []
   if ours:
-    sides.append(f'ours: jax {ours["jax"]}, XLA_FLAGS `{ours["xla_flags"]}`')
+    per_case = [f'{case} `{ours[case]["xla_flags"]}`' for case in ('train', 'ttst')
+                if 'xla_flags' in ours.get(case, {})]
+    sides.append(f'ours: jax {ours["jax"]}, XLA_FLAGS '
+                 + ('; '.join(per_case) if per_case else f'`{ours["xla_flags"]}`'))
   if theirs:
     sides.append(f'theirs: torch {theirs["torch"]}'
                  + (f' (oneDNN {theirs["onednn_version"]}, CPU capability '
@@ -203,6 +206,21 @@ def _variant_env(env: dict[str, str], variant: Variant) -> dict[str, str]:
   return env
 
 
+def _run_variant(variant: Variant, spec: dict[str, Any], python: str, env: dict[str, str]
+                 ) -> dict[str, Any]:
+  """One variant's results: theirs from one worker; ours from one worker per case, since our
+  training processes run with other XLA fusions than predicting ones (goalnet_jax.xla_defaults).
+  """
+  spec, env = dict(spec, **_variant_spec(variant)), _variant_env(env, variant)
+  if variant.side == 'theirs':
+    return run_side('theirs', spec, python, env)
+  result: dict[str, Any] = {'process_wall_s': 0.0}
+  for case in spec['cases']:
+    part = run_side('ours', dict(spec, cases=[case]), python, env)
+    result.update(part, process_wall_s=result['process_wall_s'] + part['process_wall_s'])
+  return result
+
+
 def compare(args: argparse.Namespace, env: dict[str, str], argv: list[str]) -> dict[str, Any]:
   scale_name, scale, canvas = resolve_canvas(args.canvas)
   chosen = variants(args.ours, args.theirs, args.convs)
@@ -223,8 +241,7 @@ def compare(args: argparse.Namespace, env: dict[str, str], argv: list[str]) -> d
       order = workers.alternating(chosen, r)
       done = {}
       for variant in order:
-        result = run_side(variant.side, dict(spec, **_variant_spec(variant)),
-                          pythons[variant.side], _variant_env(env, variant))
+        result = _run_variant(variant, spec, pythons[variant.side], env)
         done[variant.name] = result
         parts = []
         if 'train' in result:

@@ -11,7 +11,9 @@ from typing import Any
 def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
   """Both cases through the existing benchmark cases, in this (fresh) process."""
   from benchmarks import run
-  run.select_cpu_convs(None, (spec['scale_name'],))  # before JAX starts its backend
+  # Before JAX starts its backend; a worker that trains runs with the training fusions, so
+  # the parent runs each case in a worker of its own.
+  run.select_cpu_convs(None, (spec['scale_name'],), training='train' in spec['cases'])
   import flax
   import jax
   from benchmarks import cases
@@ -30,6 +32,7 @@ def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
                              spec['batch'], dtype=dtype, iters=spec['steps'])
     out['train'] = {key: entry[key] for key in ('times_s', 'median_s', 'cpu_s', 'compile_s',
                                                 'samples_per_s', 'gflops')}
+    out['train']['xla_flags'] = out['xla_flags']
   if 'ttst' in spec['cases']:
     entry = cases.inference_case('trajectory', spec['scale_name'], spec['infer_batch'],
                                  dtype=dtype, iters=spec['infer_iters'], ttst=True,
@@ -38,4 +41,5 @@ def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
                                                's_per_trajectory')}
     out['ttst']['cpu_s_per_trajectory'] = entry['cpu_s'] / spec['infer_batch']
     out['ttst']['rel_threshold'] = entry['rel_threshold']
+    out['ttst']['xla_flags'] = out['xla_flags']
   return out
