@@ -1,4 +1,5 @@
-"""A/B of env settings on the 1/16 train step; fresh process each, order rotating.
+"""A/B of env settings on the 1/16 train step (or $SCRIPT, run as `SCRIPT ITERS MODULE` and
+printing a RESULT line as step_time.py does); fresh process each, order rotating.
 usage: python ab_env.py ROUNDS ITERS NAME=ENVSPEC ...   (ENVSPEC: K:V;K:V or empty)"""
 import json, os, pathlib, subprocess, sys, statistics
 rounds, iters = int(sys.argv[1]), sys.argv[2]
@@ -12,7 +13,8 @@ for r in range(rounds):
     for kv in filter(None, spec.split(';')):
       k, v = kv.split(':', 1); env[k] = v
     here = pathlib.Path(__file__).resolve().parent
-    out = subprocess.run([sys.executable, str(here / 'step_time.py'), iters, module], cwd=here.parents[2],
+    script = os.environ.get('SCRIPT') or str(here / 'step_time.py')
+    out = subprocess.run([sys.executable, script, iters, module], cwd=here.parents[2],
                          env=env, capture_output=True, text=True)
     line = [l for l in out.stdout.splitlines() if l.startswith('RESULT')]
     v = json.loads(line[0][7:])['samples_per_s'] if line else None
