@@ -194,7 +194,7 @@ def select_cpu_convs(library: str | None, scales: tuple[str, ...] = (),
     canvases = [geometry.padded_size(*geometry.JAAD_IMAGE_SIZE, cases.SCALES[s]) for s in scales]
     xla_defaults.apply(max(canvases, key=lambda c: c[0] * c[1]) if canvases else None, training)
   elif not xla_defaults.backend_started():
-    flag = CPU_CONVS_FLAGS[library] + (xla_defaults.TRAINING_FUSIONS if training else '')
+    flag = xla_defaults.for_training(CPU_CONVS_FLAGS[library], training)
     os.environ['XLA_FLAGS'] = xla_defaults.with_default(os.environ.get('XLA_FLAGS', ''), flag)
 
 

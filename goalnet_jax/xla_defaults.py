@@ -65,10 +65,14 @@ def convolution_flag(canvas: Sequence[int] | None = None, training: bool = False
   """The faster convolution library's flag for a ``(height, width)`` canvas (None: large),
   without YNNPACK's reduction fusions when ``training``."""
   if canvas is not None and canvas[0] * canvas[1] < EIGEN_MIN_PIXELS:
-    library = YNNPACK_CONVOLUTIONS
-  else:
-    library = EIGEN_CONVOLUTIONS
-  return library + TRAINING_FUSIONS if training else library
+    return for_training(YNNPACK_CONVOLUTIONS, training)
+  return for_training(EIGEN_CONVOLUTIONS, training)
+
+
+def for_training(library_flag: str, training: bool) -> str:
+  """``EIGEN_CONVOLUTIONS`` or ``YNNPACK_CONVOLUTIONS``, without YNNPACK's reduction fusions
+  when ``training``."""
+  return library_flag + TRAINING_FUSIONS if training else library_flag
 
 
 def with_default(xla_flags: str, default: str, user_flags: str = '') -> str:

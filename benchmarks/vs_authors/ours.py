@@ -9,7 +9,7 @@ import platform
 from typing import Any
 
 def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
-  """Both cases through the existing benchmark cases, in this (fresh) process."""
+  """``spec['cases']`` through the existing benchmark cases, in this (fresh) process."""
   from benchmarks import run
   # Before JAX starts its backend; a worker that trains runs with the training fusions, so
   # the parent runs each case in a worker of its own.

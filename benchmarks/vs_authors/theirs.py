@@ -62,11 +62,8 @@ def import_authors(repo: str) -> tuple[types.SimpleNamespace, list[str]]:
   from utils import preprocessing
   with open(os.path.join(repo, 'config', 'jaad.yaml')) as f:
     params = yaml.safe_load(f)
-  # GoalNet-Det's package only where the checkout has it (older ones do not).
-  det_model = (importlib.import_module('model_det.model')
-               if os.path.isfile(os.path.join(repo, 'model_det', 'model.py')) else None)
-  return types.SimpleNamespace(torch=torch, model=authors_model, det_model=det_model,
-                               kmeans=authors_kmeans, pre=preprocessing, params=params), stand_ins
+  return types.SimpleNamespace(torch=torch, model=authors_model, kmeans=authors_kmeans,
+                               pre=preprocessing, params=params), stand_ins
 
 
 def _authors_net(authors: types.SimpleNamespace) -> Any:
@@ -83,7 +80,8 @@ def _authors_det_net(authors: types.SimpleNamespace) -> Any:
   """Their GoalNet-Det ``GoalNetTorch`` (``model_det/model.py``) from config/jaad.yaml, as
   their ``train_JAAD-det.py`` builds it, minus the feature module (as ``_authors_net``)."""
   p = authors.params
-  return authors.det_model.GoalNetTorch(
+  # Imported here, by the det runs alone (the CLI checked that the checkout has it).
+  return importlib.import_module('model_det.model').GoalNetTorch(
       obs_len=OBS_LEN, pred_len=PRED_LEN, segmentation_model=None, feature_extract=False,
       feature_classes=p['feature_classes'], encoder_channels=p['encoder_channels'],
       decoder_channels=p['decoder_channels'])
@@ -153,8 +151,6 @@ def authors_train(authors: types.SimpleNamespace, spec: dict[str, Any], centers:
   import numpy as np
   torch, p, canvas = authors.torch, authors.params, tuple(spec['canvas'])
   det = spec.get('module', 'trajectory') == 'det'
-  if det and authors.det_model is None:
-    raise RuntimeError('the authors\' checkout has no model_det/model.py (GoalNet-Det)')
   net = _authors_det_net(authors) if det else _authors_net(authors)
   net.train()
   optimizer = torch.optim.Adam(net.parameters(), lr=p['learning_rate'])
