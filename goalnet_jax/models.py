@@ -175,9 +175,11 @@ class HeatmapDecoder(nn.Module):
         skip = AttentionGate(inter, dtype=self.dtype, name=f'gate{i}')(x, skip)
       x = DoubleConv(width, name=f'block{i}', **block)(jnp.concatenate([x, skip], -1),
                                                        train=train)
-    logits = conv(self.out_channels, 1, dtype=self.dtype, bias_value=self.final_bias_init,
-                  name='predictor')(x)
-    return logits.astype(output_dtype(self.dtype))
+    # The logits are computed in float32 whatever the model's dtype: near the -16 prior bias a
+    # bf16 logit moves in steps of 0.125, i.e. 13% in exp(logit), and the soft-argmax over the
+    # whole canvas and the BCE would see that grid. This 1x1 conv is ~1% of the step's FLOPs.
+    return conv(self.out_channels, 1, dtype=output_dtype(self.dtype),
+                bias_value=self.final_bias_init, name='predictor')(x)
 
 
 # --- Scene feature module ------------------------------------------------------------------
@@ -267,7 +269,8 @@ class GoalNetBase(nn.Module):
     downsample: encoder downsampling, one of ``DOWNSAMPLES``.
     final_bias_init: bias init of the decoders' final 1×1 convs (official 0.0).
     freeze_trunk: stop gradients at the trunk output (the trunk is frozen in training).
-    dtype: computation dtype (parameters stay float32; outputs are at least float32).
+    dtype: computation dtype (parameters stay float32; the decoders' final 1×1 convs, and so
+      the logits, run in at least float32).
   """
   scene: str = 'features'
   attention: bool = True

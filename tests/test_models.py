@@ -270,3 +270,18 @@ def test_bilinear_stencil_equals_jax_image_resize(factor):
   n, h, w, c = x.shape
   expected = jax.image.resize(x, (n, h * factor, w * factor, c), method='bilinear')
   np.testing.assert_allclose(layers.resize_bilinear(x, factor), expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize('kind', [models.GoalNet, models.GoalNetDet])
+def test_bf16_model_computes_its_logits_in_float32(kind):
+  # Near the -16 prior bias bf16 has a spacing of 0.125: logits rounded to bf16 would all lie
+  # on that grid. Computed in float32 from the bf16 activations, almost none do.
+  model = kind(scene='none', final_bias_init=-16.0, dtype=jnp.bfloat16)
+  obs, goal, _ = inputs(with_scene=False)
+  args = (obs, goal) if kind is models.GoalNet else (obs,)
+  outputs = model.apply(random_variables(model, *args), *args)
+  for logits in (outputs if kind is models.GoalNet else (outputs,)):
+    assert logits.dtype == jnp.float32
+    logits = np.asarray(logits)
+    on_bf16_grid = logits == np.asarray(jnp.asarray(logits).astype(jnp.bfloat16), np.float32)
+    assert on_bf16_grid.mean() < 0.05
