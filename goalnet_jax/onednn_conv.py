@@ -24,7 +24,8 @@ function jitted outside ``route('xla')`` and called inside it is traced again, a
 program never mixes routes.
 
 Reproducibility: how each convolution runs on oneDNN (threads, and float32 kernels for a large
-bf16 weight gradient) is a fixed rule of its shape, never a timing (``csrc/onednn_conv.cc``),
+bf16 weight gradient except on AMD Zen 5, where oneDNN's bf16 ones measured faster) is a fixed
+rule of its shape and the CPU kind, never a timing (``csrc/onednn_conv.cc``),
 with ``threads()`` OpenMP threads; so two processes on the same machine, with the same thread
 count, compute the same bits. Across CPU kinds oneDNN picks other kernels, which sum in another
 order.

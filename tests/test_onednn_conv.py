@@ -414,3 +414,30 @@ def test_conv2d_rejects_mismatched_operands():
   with pytest.raises(ValueError, match='out_dtype'):
     onednn_conv.conv2d(jnp.ones((1, 4, 4, 2)), jnp.ones((3, 3, 2, 4)),
                        out_dtype=jnp.bfloat16)
+
+
+def cpu_family_and_vendor() -> tuple[int, str]:
+  with open('/proc/cpuinfo') as cpuinfo:
+    fields = dict(line.split(':', 1) for line in cpuinfo if ':' in line)
+  return int(fields.get('cpu family\t', '0')), fields.get('vendor_id\t', '').strip()
+
+
+@requires_onednn
+def test_how_each_problem_runs_is_the_fixed_rule():
+  """Small problems run on one thread, the others on threads(); a large bf16 weight gradient
+  runs float32 kernels on float32 copies, except on AMD Zen 5 (family 26), where oneDNN's bf16
+  kernels measured faster. The family comes from /proc/cpuinfo here, from cpuid in the binding."""
+  spec = onednn_conv.Spec(padding=((1, 1), (1, 1)))
+  small = onednn_conv._problem((1, 4, 4, 8), (3, 3, 8, 8), spec, bf16=False)
+  ok, kernels = onednn_conv.prepare(small)
+  assert ok and kernels.count('/1t') == 3 and '(float32)' not in kernels, kernels
+  large_shapes = (8, 48, 64, 32), (3, 3, 32, 32), spec  # 2^28.8 FLOPs per direction
+  ok, kernels = onednn_conv.prepare(onednn_conv._problem(*large_shapes, bf16=False))
+  assert ok and kernels.count(f'/{onednn_conv.threads()}t') == 3, kernels
+  assert '(float32)' not in kernels, kernels
+  if not onednn_conv.dtype_supported(bf16=True):
+    return  # no bf16 kernels: the bf16 rule never applies (the fallback test covers the rest)
+  ok, kernels = onednn_conv.prepare(onednn_conv._problem(*large_shapes, bf16=True, bf16_out=True))
+  family, vendor = cpu_family_and_vendor()
+  zen5 = vendor == 'AuthenticAMD' and family == 26
+  assert ok and kernels.endswith(' (float32)') != zen5, (family, vendor, kernels)

@@ -21,12 +21,16 @@
 // concurrently do not each start a team of OpenMP threads on the same cores.
 //
 // Reproducibility: how a primitive runs (its thread count, and float32 kernels for a large
-// bf16 weight gradient) is a fixed rule of the problem (Choose), never a timing, so two
+// bf16 weight gradient) is a fixed rule of the problem and the CPU kind (Choose), never a
+// timing, so two
 // processes on one machine build the same primitives and sum in the same order. The thread
 // count comes from Python with the problem (the process's CPUs, or $OMP_NUM_THREADS), not
 // from whichever thread happens to call.
 
 #include <omp.h>
+#if defined(__x86_64__) || defined(__i386__)
+#include <cpuid.h>
+#endif
 
 #include <cstdint>
 #include <cstring>
@@ -35,6 +39,7 @@
 #include <mutex>
 #include <optional>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "oneapi/dnnl/dnnl.hpp"
@@ -122,13 +127,41 @@ enum Kind : int64_t { kForward = 0, kBackwardData = 1, kBackwardWeights = 2 };
 constexpr int64_t kSmallFlops = int64_t{1} << 22;
 // A bf16 weight gradient above this many FLOPs runs float32 kernels: oneDNN 3.2's bf16
 // weight-gradient kernel on a team took 120-140 ms where one thread took 0.45 ms (6x8 64->64
-// layers, AVX512-BF16 EPYC), and float32 kernels also sum in float32 throughout.
+// layers, AVX512-BF16 EPYC of 21 Dec 2026), and float32 kernels also sum in float32 throughout.
 constexpr int64_t kUpconvertFlops = int64_t{1} << 26;
+
+// The CPU's family as /proc/cpuinfo gives it (base family, plus the extended family where the
+// base is 15), with whether its vendor is AMD; {0, false} off x86.
+std::pair<unsigned, bool> CpuFamily() {
+#if defined(__x86_64__) || defined(__i386__)
+  unsigned eax, ebx, ecx, edx;
+  if (!__get_cpuid(0, &eax, &ebx, &ecx, &edx)) return {0, false};
+  const bool amd = ebx == 0x68747541 && edx == 0x69746e65 && ecx == 0x444d4163;  // AuthenticAMD
+  if (!__get_cpuid(1, &eax, &ebx, &ecx, &edx)) return {0, amd};
+  const unsigned base = (eax >> 8) & 0xf;
+  return {base == 0xf ? base + ((eax >> 20) & 0xff) : base, amd};
+#else
+  return {0, false};
+#endif
+}
+
+// The bf16 weight-gradient rule is per CPU kind measured. On AMD Zen 5 (family 26) oneDNN's
+// bf16 weight-gradient kernels made the bf16 1/16 train step 1.11x the float32-kernel rule in
+// fresh processes (benchmarks/results/avx512bf16_epyc_zen5/bf16_weight_gradient_kernels.txt),
+// so every bf16 weight gradient stays on them there; every other CPU keeps kUpconvertFlops.
+bool Bf16WeightGradientKernels() {
+  static const bool zen5 = [] {
+    const auto [family, amd] = CpuFamily();
+    return amd && family == 26;
+  }();
+  return zen5;
+}
 
 Variant Choose(const Problem& p, Kind kind) {
   const int64_t flops = Flops(p);
   const int threads = flops < kSmallFlops ? 1 : static_cast<int>(p.threads);
-  return {threads, kind == kBackwardWeights && p.bf16 && flops >= kUpconvertFlops};
+  return {threads, kind == kBackwardWeights && p.bf16 && flops >= kUpconvertFlops &&
+                       !Bf16WeightGradientKernels()};
 }
 
 // Sets the calling thread's OpenMP thread count for a scope, restored however it is left.
