@@ -7,8 +7,9 @@ futures out, in original pixels (SPEC §6; GoalNet-Det: SPEC §4b).
 * ``models.GoalNet``: K goals, K centre trajectories and K box trajectories with the K
   probabilities, most probable first (or, for K = 1, the one future of a ``goalnet_jax.readouts``
   readout). The encoder and the goal decoder run once per batch; the K trajectory decodes are one
-  batched call over N * K (features repeated K times), or ``K / decode_chunk`` such calls under
-  ``lax.map`` to bound memory for large K (e.g. the 2,000 samples of the KDE-NLL).
+  batched call over N * K goal maps (the N tracks' features read once, not repeated K times:
+  ``GoalNet.decode_traj``), or ``K / decode_chunk`` such calls under ``lax.map`` to bound
+  memory for large K (e.g. the 2,000 samples of the KDE-NLL).
 * ``models.GoalNetDet``: one U-Net pass; the soft-argmax of each of its 45 maps is the one
   future (K = 1, probability 1), its step-45 centre the goal. It draws nothing: the keys, TTST
   and the readout do not apply.
@@ -151,8 +152,7 @@ def _decode_centers(model: models.GoalNet, variables: Any, features: list[jax.Ar
     """(N, c, 2) goals -> (N, c, 45, 2) centres in heatmap pixels."""
     c = chunk_goals.shape[1]
     goal_maps = heatmaps.distance_maps(chunk_goals.reshape(n * c, 1, 2), height, width, side)
-    logits = apply([_repeat(f, c) for f in features], goal_maps,
-                   method=models.GoalNet.decode_traj)
+    logits = apply(features, goal_maps, method=models.GoalNet.decode_traj)
     return heatmaps.soft_argmax(logits).reshape(n, c, FUTURE_STEPS, 2)
 
   if chunk == k:

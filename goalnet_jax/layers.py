@@ -8,7 +8,7 @@ everywhere in the trajectory module.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
@@ -38,6 +38,31 @@ def check_choice(field: str, value: Any, allowed: Sequence[Any]) -> None:
     raise ValueError(f'{field} must be one of {tuple(allowed)}, got {value!r}')
 
 
+class RepeatedConcat(NamedTuple):
+  """``concatenate([repeat(shared, K), own], -1)``, not built: ``shared`` ``(N, H, W, Cs)`` is
+  the same for each K consecutive rows of ``own`` ``(N * K, H, W, Co)``, as a track's features
+  are for its K goals in TTST. A ``Conv`` of it computes the shared channels' part once per N.
+  """
+  shared: jax.Array
+  own: jax.Array
+
+  @property
+  def repeats(self) -> int:
+    return self.own.shape[0] // self.shared.shape[0]
+
+  @property
+  def shape(self) -> tuple[int, ...]:
+    return (*self.own.shape[:-1], self.shared.shape[-1] + self.own.shape[-1])
+
+
+def as_array(x: jax.Array | RepeatedConcat) -> jax.Array:
+  """``x``, with a ``RepeatedConcat`` built."""
+  if isinstance(x, RepeatedConcat):
+    return jnp.concatenate([jnp.repeat(x.shared, x.repeats, axis=0), x.own.astype(x.shared.dtype)],
+                           axis=-1)
+  return x
+
+
 class Conv(nn.Module):
   """A biased 2-D convolution of NHWC images with an HWIO kernel, on oneDNN or XLA.
 
@@ -47,7 +72,8 @@ class Conv(nn.Module):
   when traced, it runs on oneDNN: ``dtype`` operands, float32 accumulation (bias included),
   a ``dtype`` result. Elsewhere (an accelerator, several devices, ``GOALNET_CONV=xla``, no oneDNN, a
   convolution oneDNN has no kernel for) it is ``lax.conv_general_dilated`` as in ``nn.Conv``.
-  Leading batch axes beyond one are folded into it.
+  Leading batch axes beyond one are folded into it. A 1x1 ``Conv`` of a ``RepeatedConcat``
+  convolves its shared channels once per repeated row and adds the own channels' products.
   """
   features: int
   kernel_size: int
@@ -59,11 +85,24 @@ class Conv(nn.Module):
   bias_value: float = 0.0
 
   @nn.compact
-  def __call__(self, x: jax.Array) -> jax.Array:
+  def __call__(self, x: jax.Array | RepeatedConcat) -> jax.Array:
     size = self.kernel_size
     kernel = self.param('kernel', kernel_init,
                         (size, size, x.shape[-1] // self.groups, self.features))
     bias = self.param('bias', nn.initializers.constant(self.bias_value), (self.features,))
+    if not isinstance(x, RepeatedConcat):
+      return self._convolve(x, kernel, bias)
+    if size != 1 or self.groups != 1 or self.strides != 1:
+      raise ValueError('a RepeatedConcat is convolved by ungrouped 1x1 stride-1 Convs only')
+    split = x.shared.shape[-1]
+    shared = self._convolve(x.shared, kernel[:, :, :split], bias)
+    # The own channels (the goal map) are few: their products are elementwise, for XLA to fuse
+    # with the sum and whatever reads it.
+    own = jnp.einsum('...c,co->...o', x.own.astype(self.dtype),
+                     kernel[0, 0, split:].astype(self.dtype))
+    return jnp.repeat(shared, x.repeats, axis=0) + own
+
+  def _convolve(self, x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
     images = x.reshape(-1, *x.shape[-3:])
     spec = onednn_conv.Spec(strides=(self.strides,) * 2, padding=((self.padding,) * 2,) * 2,
                             dilation=(self.dilation,) * 2, groups=self.groups)

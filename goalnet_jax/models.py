@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from goalnet_jax import heatmaps
-from goalnet_jax.layers import (ACTIVATIONS, DOWNSAMPLES, NORMS, ConvNormAct, activate,
-                                check_choice, conv, dense, downsample, layer_norm, normalize,
-                                resize_bilinear)
+from goalnet_jax.layers import (ACTIVATIONS, DOWNSAMPLES, NORMS, ConvNormAct, RepeatedConcat,
+                                activate, as_array, check_choice, conv, dense, downsample,
+                                layer_norm, normalize, resize_bilinear)
 
 SCENES = ('features', 'rgb', 'none')
 # config.model.dtype by name, and config.model.kind: GoalNet, or the authors' deterministic
@@ -123,11 +123,11 @@ class AttentionGate(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, gate: jax.Array, skip: jax.Array) -> jax.Array:
+  def __call__(self, gate: jax.Array, skip: jax.Array | RepeatedConcat) -> jax.Array:
     g = conv(self.inter_channels, 1, dtype=self.dtype, name='w_g')(gate)
     s = conv(self.inter_channels, 1, dtype=self.dtype, name='w_x')(skip)
     psi = conv(1, 1, dtype=self.dtype, name='psi')(nn.relu(g + s))
-    return skip * nn.sigmoid(psi)
+    return as_array(skip) * nn.sigmoid(psi)
 
 
 class DoubleConv(nn.Module):
@@ -161,11 +161,12 @@ class HeatmapDecoder(nn.Module):
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, features: Sequence[jax.Array], *, train: bool = False) -> jax.Array:
+  def __call__(self, features: Sequence[jax.Array | RepeatedConcat], *,
+               train: bool = False) -> jax.Array:
     if len(features) != len(self.channels) + 1:
       raise ValueError(f'expected {len(self.channels) + 1} features, got {len(features)}')
     block = dict(norm=self.norm, activation=self.activation, dtype=self.dtype)
-    x = features[-1]
+    x = as_array(features[-1])
     centre = ASPP if self.aspp else ConvNormAct
     x = centre(2 * x.shape[-1], name='center', **block)(x, train=train)
     for i, (width, skip) in enumerate(zip(self.channels, reversed(features[:-1]))):
@@ -173,8 +174,8 @@ class HeatmapDecoder(nn.Module):
       if self.attention:
         inter = (width + skip.shape[-1]) // 2
         skip = AttentionGate(inter, dtype=self.dtype, name=f'gate{i}')(x, skip)
-      x = DoubleConv(width, name=f'block{i}', **block)(jnp.concatenate([x, skip], -1),
-                                                       train=train)
+      x = DoubleConv(width, name=f'block{i}', **block)(
+          jnp.concatenate([x, as_array(skip)], -1), train=train)
     # The logits are computed in float32 whatever the model's dtype: near the -16 prior bias a
     # bf16 logit moves in steps of 0.125, i.e. 13% in exp(logit), and the soft-argmax over the
     # whole canvas and the BCE would see that grid. This 1x1 conv is ~1% of the step's FLOPs.
@@ -353,13 +354,21 @@ class GoalNet(GoalNetBase):
 
   def decode_traj(self, features: Sequence[jax.Array], goal_map: jax.Array, *,
                   train: bool = False) -> jax.Array:
-    """Encoder features and the ``(N, H, W, 1)`` goal distance map -> ``(N, H, W, 45)`` logits.
+    """Encoder features of N tracks and ``(N * K, H, W, 1)`` goal distance maps, K for each
+    track in a row -> ``(N * K, H, W, 45)`` logits.
 
-    The goal map, average-pooled to each level, is concatenated to every feature.
+    The goal map, average-pooled to each level, is concatenated to every feature. For K > 1 the
+    features are not repeated K times: the attention gates convolve them once per track.
     """
+    n, goals = features[0].shape[0], goal_map.shape[0]
+    if goals % n:
+      raise ValueError(f'{goals} goal maps are not a whole number for each of {n} tracks')
     pyramid = heatmaps.pool_pyramid(jnp.asarray(goal_map, self.dtype), levels=len(features))
-    features = [jnp.concatenate([f, g.astype(f.dtype)], axis=-1)
-                for f, g in zip(features, pyramid)]
+    if goals == n:
+      features = [jnp.concatenate([f, g.astype(f.dtype)], axis=-1)
+                  for f, g in zip(features, pyramid)]
+    else:
+      features = [RepeatedConcat(f, g) for f, g in zip(features, pyramid)]
     return self.traj_decoder(features, train=train)
 
   def __call__(self, obs_maps: jax.Array, goal_map: jax.Array,

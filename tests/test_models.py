@@ -285,3 +285,40 @@ def test_bf16_model_computes_its_logits_in_float32(kind):
     logits = np.asarray(logits)
     on_bf16_grid = logits == np.asarray(jnp.asarray(logits).astype(jnp.bfloat16), np.float32)
     assert on_bf16_grid.mean() < 0.05
+
+
+@pytest.mark.parametrize('attention', [True, False])
+def test_k_goals_decode_from_shared_features_as_from_repeated_ones(attention):
+  # TTST decodes K goals of each track: the decoder reads the N tracks' features once
+  # (layers.RepeatedConcat) instead of N * K copies, and gives what the copies give.
+  model = models.GoalNet(scene='none', attention=attention)
+  obs, _, _ = inputs(with_scene=False)
+  k = 3
+  goal_maps = jax.random.uniform(jax.random.key(5), (N * k, H, W, 1))
+  variables = random_variables(model, obs, goal_maps[:N])
+  features = model.apply(variables, model.apply(variables, obs, None,
+                                                method=models.GoalNet.encoder_input),
+                         method=models.GoalNet.encode)
+  shared = model.apply(variables, features, goal_maps, method=models.GoalNet.decode_traj)
+  repeated = model.apply(variables, [jnp.repeat(f, k, axis=0) for f in features], goal_maps,
+                         method=models.GoalNet.decode_traj)
+  assert shared.shape == (N * k, H, W, models.FUTURE_STEPS)
+  np.testing.assert_allclose(shared, repeated, rtol=1e-5, atol=1e-5)
+  with pytest.raises(ValueError, match='5 goal maps are not a whole number for each of 2'):
+    model.apply(variables, features, goal_maps[:5], method=models.GoalNet.decode_traj)
+
+
+def test_conv_of_a_repeated_concat_is_the_conv_of_the_concatenation():
+  rng = np.random.default_rng(0)
+  x = layers.RepeatedConcat(jnp.asarray(rng.normal(size=(2, 5, 7, 6)), jnp.float32),
+                            jnp.asarray(rng.normal(size=(6, 5, 7, 1)), jnp.float32))
+  assert x.repeats == 3 and x.shape == (6, 5, 7, 7)
+  built = layers.as_array(x)
+  np.testing.assert_array_equal(built[4, ..., :6], x.shared[1])
+  np.testing.assert_array_equal(built[4, ..., 6:], x.own[4])
+  conv = layers.conv(4, 1, bias_value=0.5)
+  variables = conv.init(jax.random.key(0), built)
+  np.testing.assert_allclose(conv.apply(variables, x), conv.apply(variables, built),
+                             rtol=1e-5, atol=1e-6)
+  with pytest.raises(ValueError, match='ungrouped 1x1 stride-1'):
+    layers.conv(4, 3).init(jax.random.key(0), x)
