@@ -43,9 +43,6 @@ METRICS_FILE = 'metrics.jsonl'
 PERIODIC_DIR = 'checkpoints'
 BEST_DIR = 'best'
 BBOX_DIR = 'bbox'
-# TTST threshold of a config written before data.ttst_threshold existed: the authors' JAAD and
-# PIE setting (configs/base.py), which every dataset of this project used when that field came.
-LEGACY_TTST_THRESHOLD = 1e-4
 REASON_CHARS = 300  # of a failed restore's message, in the one line of its error
 
 
@@ -126,25 +123,14 @@ def save_config(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) 
 
 
 def load_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
-  """The workdir's config, checked (``config_checks``); one saved before
-  ``data.ttst_threshold`` existed gets ``LEGACY_TTST_THRESHOLD``."""
+  """The workdir's config, checked (``config_checks.load_json``)."""
   path = pathlib.Path(workdir) / CONFIG_FILE
   if not path.exists():
     raise CheckpointError(f'{path}: no such file (not a training workdir)')
   try:
-    fields = json.loads(path.read_text())
-  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-    raise CheckpointError(f'{path}: not a readable JSON config ({e})') from None
-  if not isinstance(fields, dict):
-    raise CheckpointError(f'{path}: not a JSON object')
-  config = ml_collections.ConfigDict(fields)
-  if 'data' in config and 'ttst_threshold' not in config.data:
-    config.data.ttst_threshold = LEGACY_TTST_THRESHOLD
-  try:
-    config_checks.check(config, str(path))
+    return config_checks.load_json(path)
   except config_checks.ConfigError as e:
     raise CheckpointError(str(e)) from None
-  return config
 
 
 def manager(directory: str | pathlib.Path, *, max_to_keep: int | None,

@@ -4,8 +4,9 @@ allowed.
 
 The rules are written next to the defaults, one line per key (``configs/base.RULES``, with the
 combinations in ``configs/base.COMBINATIONS``) out of the kinds of rule in
-``goalnet_jax.config_rules``; this module applies them. Every way a config comes in passes through ``check``: ``train``'s ``--config`` flag
-(``flag_config``), ``evaluate --config`` (``load_file``), a checkpoint's ``config.json``
+``goalnet_jax.config_rules``; this module applies them. Every way a config comes in passes
+through ``check``: ``train``'s ``--config`` flag (``flag_config``), ``evaluate --config``
+(``load_file``: a .py or a JSON config), a checkpoint's ``config.json``
 (``checkpoints.load_config``: predict, evaluate, export, visualize, ``init.checkpoint``) and
 the benchmarks' configs; ``train`` also checks its batches against the devices
 (``check_devices``) once JAX knows them. The code that uses a value trusts it.
@@ -18,6 +19,7 @@ error (a config of another version, or a new key whose rule is missing).
 from __future__ import annotations
 
 import importlib.util
+import json
 import pathlib
 from typing import Any, Callable, Iterator, Mapping
 
@@ -128,11 +130,37 @@ def _loaded(get_config: Callable[[], Any], source: str) -> ml_collections.Config
   return config
 
 
+# TTST threshold of a config written before data.ttst_threshold existed: the authors' JAAD and
+# PIE setting (configs/base.py), which every dataset of this project used when that field came.
+LEGACY_TTST_THRESHOLD = 1e-4
+
+
+def load_json(path: str | pathlib.Path) -> ml_collections.ConfigDict:
+  """A JSON config such as a workdir's ``config.json``, checked; one saved before
+  ``data.ttst_threshold`` existed gets ``LEGACY_TTST_THRESHOLD``."""
+  try:
+    fields = json.loads(pathlib.Path(path).read_text())
+  except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise ConfigError(f'{path}: not a readable JSON config ({e})') from None
+  if not isinstance(fields, dict):
+    raise ConfigError(f'{path}: not a JSON object')
+  config = ml_collections.ConfigDict(fields)
+  if 'data' in config and 'ttst_threshold' not in config.data:
+    config.data.ttst_threshold = LEGACY_TTST_THRESHOLD
+  check(config, str(path))
+  return config
+
+
 def load_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
-  """``get_config()`` of a config file such as ``configs/jaad.py``, checked."""
+  """A config file, checked: ``get_config()`` of a Python one such as ``configs/jaad.py``, or
+  a JSON one such as a workdir's ``config.json`` (``load_json``)."""
   file = pathlib.Path(path)
   if not file.is_file():
     raise ConfigError(f'{file}: no such config file')
+  if file.suffix == '.json':
+    return load_json(file)
+  if file.suffix != '.py':
+    raise ConfigError(f'{file}: not a config file (a .py with get_config(), or a .json)')
   spec = importlib.util.spec_from_file_location(f'_config_{file.stem}', file)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)

@@ -146,7 +146,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('--checkpoint', help='training workdir or checkpoint folder')
-  parser.add_argument('--config', help='config file (default: the checkpoint\'s config.json)')
+  parser.add_argument('--config', help='config file: a .py with get_config() or a JSON config '
+                      '(default: the checkpoint\'s config.json)')
   parser.add_argument('--baseline', choices=['cv'], help='score constant velocity instead')
   parser.add_argument('--predictions', help='score this predictions file (.npz, any method; '
                       'see the module docstring) instead')

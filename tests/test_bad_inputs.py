@@ -134,18 +134,29 @@ def test_evaluate_config_files_and_a_checkpoints_config_json(tmp_path, capsys):
                       '  config = jaad.get_config()\n  config.trian.lr = 1\n  return config\n')
   workdir = helpers.make_workdir(tmp_path / 'workdir', with_bbox=False)
   fields = json.loads((workdir / checkpoints.CONFIG_FILE).read_text())
+  # A workdir's config.json is also a config file for --config, e.g. edited to another dtype.
+  edited = tmp_path / 'edited.json'
+  edited.write_text(json.dumps({**fields, 'model': {**fields['model'], 'dtype': 'bfloat16'}}))
+  assert config_checks.load_file(edited).model.dtype == 'bfloat16'
+  assert config_checks.load_file(edited).to_dict()['data'].items() >= fields['data'].items()
+  text = tmp_path / 'config.txt'
+  text.write_text('{}')
   fields['data']['scale'] = -1
   (workdir / checkpoints.CONFIG_FILE).write_text(json.dumps(fields))
   capsys.readouterr()
   for argv in (['--baseline', 'cv', '--config', str(bad)],
                ['--baseline', 'cv', '--config', str(misspelt)],
                ['--baseline', 'cv', '--config', str(tmp_path / 'nosuch.py')],
+               ['--baseline', 'cv', '--config', str(text)],
+               ['--baseline', 'cv', '--config', str(workdir / checkpoints.CONFIG_FILE)],
                ['--checkpoint', str(workdir)]):
     assert evaluate.main(argv) == 2, argv
   assert capsys.readouterr().err.splitlines() == [
       f'error: {bad}: train.batch_size=0: must be an integer >= 1',
       f'error: {misspelt}: no such key \'trian\' Did you mean "train" instead of "trian"?',
       f'error: {tmp_path / "nosuch.py"}: no such config file',
+      f'error: {text}: not a config file (a .py with get_config(), or a .json)',
+      f'error: {workdir / checkpoints.CONFIG_FILE}: data.scale=-1: must be a finite number > 0',
       f'error: {workdir / checkpoints.CONFIG_FILE}: data.scale=-1: must be a finite number > 0']
 
 
