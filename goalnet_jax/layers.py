@@ -70,8 +70,9 @@ class Conv(nn.Module):
   replaces (``kernel`` (k, k, C/groups, features), ``bias``, float32, operands cast to
   ``dtype``), so checkpoints are interchangeable. Where ``onednn_conv.supports`` the problem
   when traced, it runs on oneDNN: ``dtype`` operands, float32 accumulation (bias included),
-  a ``dtype`` result. Elsewhere (an accelerator, several devices, ``GOALNET_CONV=xla``, no oneDNN, a
-  convolution oneDNN has no kernel for) it is ``lax.conv_general_dilated`` as in ``nn.Conv``.
+  an ``out_dtype`` result (default ``dtype``). Elsewhere (an accelerator, several devices,
+  ``GOALNET_CONV=xla``, no oneDNN, a convolution oneDNN has no kernel for) it is
+  ``lax.conv_general_dilated`` as in ``nn.Conv``.
   Leading batch axes beyond one are folded into it. A 1x1 ``Conv`` of a ``RepeatedConcat``
   convolves its shared channels once per repeated row and adds the own channels' products.
   """
@@ -83,6 +84,7 @@ class Conv(nn.Module):
   groups: int = 1
   dtype: Any = jnp.float32
   bias_value: float = 0.0
+  out_dtype: Any = None
 
   @nn.compact
   def __call__(self, x: jax.Array | RepeatedConcat) -> jax.Array:
@@ -106,27 +108,37 @@ class Conv(nn.Module):
     images = x.reshape(-1, *x.shape[-3:])
     spec = onednn_conv.Spec(strides=(self.strides,) * 2, padding=((self.padding,) * 2,) * 2,
                             dilation=(self.dilation,) * 2, groups=self.groups)
+    out_dtype = self.dtype if self.out_dtype is None else self.out_dtype
     bf16 = jnp.dtype(self.dtype) == jnp.bfloat16
     if jnp.dtype(self.dtype) in (jnp.float32, jnp.bfloat16) and onednn_conv.supports(
-        images.shape, kernel.shape, spec, bf16, bf16_out=bf16):
+        images.shape, kernel.shape, spec, bf16, bf16_out=jnp.dtype(out_dtype) == jnp.bfloat16):
       y = onednn_conv.conv2d(images, kernel, bias, spec, compute_dtype=self.dtype,
-                             out_dtype=self.dtype)
+                             out_dtype=out_dtype)
     else:
       y = jax.lax.conv_general_dilated(
           images.astype(self.dtype), kernel.astype(self.dtype), spec.strides, spec.padding,
           rhs_dilation=spec.dilation, dimension_numbers=onednn_conv.DIMENSIONS,
-          feature_group_count=self.groups)
-      y = y + bias.astype(self.dtype)
+          feature_group_count=self.groups, preferred_element_type=out_dtype)
+      y = y + bias.astype(out_dtype)
     return y.reshape(*x.shape[:-3], *y.shape[-3:])
 
 
 def conv(features: int, kernel_size: int, *, strides: int = 1, dilation: int = 1,
          groups: int = 1, dtype: Any = jnp.float32, bias_value: float = 0.0,
-         name: str | None = None) -> Conv:
+         out_dtype: Any = None, name: str | None = None) -> Conv:
   """A biased convolution; stride-1 kernels are zero-padded to keep the size ("same")."""
   pad = dilation * (kernel_size - 1) // 2 if strides == 1 else 0
   return Conv(features, kernel_size, strides=strides, padding=pad, dilation=dilation,
-              groups=groups, dtype=dtype, bias_value=bias_value, name=name)
+              groups=groups, dtype=dtype, bias_value=bias_value, out_dtype=out_dtype, name=name)
+
+
+def norm_input_dtype(norm: str, dtype: Any) -> Any:
+  """What a convolution of ``dtype`` writes for ``normalize(norm, ...)`` to read: at least
+  float32. A normalisation subtracts the channels' mean and divides by their spread; where the
+  mean dwarfs the spread, bf16 values rounded at the mean's scale leave little of it. (In the
+  bf16 1/16 model the gradients of encoder stage 2 were 21% off float32's with bf16 conv
+  results, within 9% with float32 ones, the same weights and batches.)"""
+  return dtype if norm == 'none' else jnp.promote_types(dtype, jnp.float32)
 
 
 def dense(features: int, *, dtype: Any = jnp.float32, name: str | None = None) -> nn.Dense:
@@ -226,7 +238,7 @@ class ConvNormAct(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
     x = conv(self.features, self.kernel_size, strides=self.strides, dilation=self.dilation,
-             dtype=self.dtype, name='conv')(x)
+             dtype=self.dtype, out_dtype=norm_input_dtype(self.norm, self.dtype), name='conv')(x)
     x = normalize(self.norm, x, train=train, dtype=self.dtype)
     return activate(self.activation, x)
 

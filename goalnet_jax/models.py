@@ -23,7 +23,7 @@ import numpy as np
 from goalnet_jax import heatmaps
 from goalnet_jax.layers import (ACTIVATIONS, DOWNSAMPLES, NORMS, ConvNormAct, RepeatedConcat,
                                 activate, as_array, check_choice, conv, dense, downsample,
-                                layer_norm, normalize, resize_bilinear)
+                                layer_norm, norm_input_dtype, normalize, resize_bilinear)
 
 SCENES = ('features', 'rgb', 'none')
 # config.model.dtype by name, and config.model.kind: GoalNet, or the authors' deterministic
@@ -112,7 +112,8 @@ class ASPP(nn.Module):
                 conv(self.features, 1, dtype=self.dtype, name='branch1')(x)]
     branches += [conv(self.features, 3, dilation=d, dtype=self.dtype, name=f'branch{d}')(x)
                  for d in ASPP_DILATIONS]
-    x = conv(self.features, 1, dtype=self.dtype, name='project')(jnp.concatenate(branches, -1))
+    x = conv(self.features, 1, dtype=self.dtype, out_dtype=norm_input_dtype(self.norm, self.dtype),
+             name='project')(jnp.concatenate(branches, -1))
     x = normalize(self.norm, x, train=train, dtype=self.dtype)
     return activate(self.activation, x)
 
@@ -126,8 +127,12 @@ class AttentionGate(nn.Module):
   def __call__(self, gate: jax.Array, skip: jax.Array | RepeatedConcat) -> jax.Array:
     g = conv(self.inter_channels, 1, dtype=self.dtype, name='w_g')(gate)
     s = conv(self.inter_channels, 1, dtype=self.dtype, name='w_x')(skip)
-    psi = conv(1, 1, dtype=self.dtype, name='psi')(nn.relu(g + s))
-    return as_array(skip) * nn.sigmoid(psi)
+    # The gate and the product in at least float32, rounded to dtype after: the gradient of
+    # psi sums skip x its cotangent over the channels, which cancel (in bf16 the full-
+    # resolution gate's weight gradients were 14-19% off float32's; float32 is 1 channel here).
+    wide = output_dtype(self.dtype)
+    psi = conv(1, 1, dtype=self.dtype, out_dtype=wide, name='psi')(nn.relu(g + s))
+    return (as_array(skip).astype(wide) * nn.sigmoid(psi)).astype(self.dtype)
 
 
 class DoubleConv(nn.Module):
@@ -194,7 +199,8 @@ class ConvNeXtBlock(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     channels = x.shape[-1]
-    y = conv(channels, 7, groups=channels, dtype=self.dtype, name='dwconv')(x)
+    y = conv(channels, 7, groups=channels, dtype=self.dtype,
+             out_dtype=norm_input_dtype('layer', self.dtype), name='dwconv')(x)
     y = layer_norm(dtype=self.dtype, name='norm')(y)
     y = dense(4 * channels, dtype=self.dtype, name='pwconv1')(y)
     y = nn.gelu(y, approximate=False)
@@ -216,7 +222,8 @@ class ConvNeXtTiny(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    x = conv(self.widths[0], 4, strides=4, dtype=self.dtype, name='stem_conv')(x)
+    x = conv(self.widths[0], 4, strides=4, dtype=self.dtype,
+             out_dtype=norm_input_dtype('layer', self.dtype), name='stem_conv')(x)
     x = layer_norm(dtype=self.dtype, name='stem_norm')(x)
     for s, (depth, width) in enumerate(zip(self.depths, self.widths)):
       if s > 0:

@@ -322,3 +322,43 @@ def test_conv_of_a_repeated_concat_is_the_conv_of_the_concatenation():
                              rtol=1e-5, atol=1e-6)
   with pytest.raises(ValueError, match='ungrouped 1x1 stride-1'):
     layers.conv(4, 3).init(jax.random.key(0), x)
+
+
+def test_bf16_conv_norm_act_keeps_the_channel_spread_under_a_large_mean():
+  # The conv writes float32 for its norm: a channel mean of 64 and a spread of ~0.2 would keep
+  # under 2 bits of the spread in bf16 (spacing 0.25-0.5 at 64).
+  rng = np.random.default_rng(0)
+  x = jnp.asarray(rng.normal(size=(2, 8, 8, 16)), jnp.float32).astype(jnp.bfloat16)
+  block = layers.ConvNormAct(16, norm='layer')
+  variables = block.init(jax.random.key(0), x.astype(jnp.float32))
+  variables['params']['conv']['bias'] = jnp.full((16,), 64.0)
+  want = block.apply(variables, x.astype(jnp.float32))
+  got = block.clone(dtype=jnp.bfloat16).apply(variables, x).astype(jnp.float32)
+  assert got.dtype == jnp.float32 and float(jnp.std(want)) > 0.3
+  np.testing.assert_allclose(got, want, atol=0.05)
+  assert layers.norm_input_dtype('layer', jnp.bfloat16) == jnp.float32
+  assert layers.norm_input_dtype('none', jnp.bfloat16) == jnp.bfloat16
+
+
+def test_bf16_attention_gate_gradients_survive_cancelling_channels():
+  # psi's gradient sums skip x the output's cotangent over the channels; here they cancel to 1%
+  # of each term. Summed in float32 the bf16 gate's bias gradients stay within 1% of float32's
+  # (products rounded to bf16 first: 16% and 9% off).
+  rng = np.random.default_rng(0)
+  bf16_values = lambda a: jnp.asarray(a, jnp.float32).astype(jnp.bfloat16).astype(jnp.float32)
+  gate = bf16_values(rng.normal(size=(2, 8, 8, 16)))
+  skip = bf16_values(np.repeat(rng.normal(size=(2, 8, 8, 8)) * 4, 2, axis=-1))  # equal pairs
+  cotangent = bf16_values(np.tile([1.0, -0.99], 8) * np.ones((2, 8, 8, 16)))
+  module = models.AttentionGate(8)
+  variables = module.init(jax.random.key(0), gate, skip)
+
+  def bias_gradients(dtype):
+    loss = lambda v: jnp.sum(module.clone(dtype=dtype).apply(
+        v, gate.astype(dtype), skip.astype(dtype)).astype(jnp.float32) * cotangent)
+    grads = jax.grad(loss)(variables)['params']
+    return {name: np.asarray(grads[name]['bias']) for name in ('psi', 'w_x')}
+
+  want, got = bias_gradients(jnp.float32), bias_gradients(jnp.bfloat16)
+  for name in want:
+    error = np.linalg.norm(got[name] - want[name]) / np.linalg.norm(want[name])
+    assert error < 0.01, (name, error)
