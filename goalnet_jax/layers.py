@@ -58,8 +58,8 @@ class RepeatedConcat(NamedTuple):
 def as_array(x: jax.Array | RepeatedConcat) -> jax.Array:
   """``x``, with a ``RepeatedConcat`` built."""
   if isinstance(x, RepeatedConcat):
-    return jnp.concatenate([jnp.repeat(x.shared, x.repeats, axis=0), x.own.astype(x.shared.dtype)],
-                           axis=-1)
+    return jnp.concatenate(
+        [jnp.repeat(x.shared, x.repeats, axis=0), x.own.astype(x.shared.dtype)], axis=-1)
   return x
 
 
@@ -72,9 +72,9 @@ class Conv(nn.Module):
   when traced, it runs on oneDNN: ``dtype`` operands, float32 accumulation (bias included),
   an ``out_dtype`` result (default ``dtype``). Elsewhere (an accelerator, several devices,
   ``GOALNET_CONV=xla``, no oneDNN, a convolution oneDNN has no kernel for) it is
-  ``lax.conv_general_dilated`` as in ``nn.Conv``.
-  Leading batch axes beyond one are folded into it. A 1x1 ``Conv`` of a ``RepeatedConcat``
-  convolves its shared channels once per repeated row and adds the own channels' products.
+  ``lax.conv_general_dilated`` as in ``nn.Conv``. Leading batch axes beyond one are folded
+  into it. A 1x1 ``Conv`` of a ``RepeatedConcat`` convolves its shared channels once per
+  repeated row and adds the own channels' products.
   """
   features: int
   kernel_size: int

@@ -22,10 +22,9 @@
 //
 // Reproducibility: how a primitive runs (its thread count, and float32 kernels for a large
 // bf16 weight gradient) is a fixed rule of the problem and the CPU kind (Choose), never a
-// timing, so two
-// processes on one machine build the same primitives and sum in the same order. The thread
-// count comes from Python with the problem (the process's CPUs, or $OMP_NUM_THREADS), not
-// from whichever thread happens to call.
+// timing, so two processes on one machine build the same primitives and sum in the same
+// order. The thread count comes from Python with the problem (the process's CPUs, or
+// $OMP_NUM_THREADS), not from whichever thread happens to call.
 
 #include <omp.h>
 #if defined(__x86_64__) || defined(__i386__)
