@@ -70,7 +70,10 @@ class Conv(nn.Module):
   replaces (``kernel`` (k, k, C/groups, features), ``bias``, float32, operands cast to
   ``dtype``), so checkpoints are interchangeable. Where ``onednn_conv.supports`` the problem
   when traced, it runs on oneDNN: ``dtype`` operands, float32 accumulation (bias included),
-  an ``out_dtype`` result (default ``dtype``). Elsewhere (an accelerator, several devices,
+  a result of at least float32 (bf16 models run their convolutions on bf16 operands and all
+  else in float32: their activations in bf16 made the 1/16 step 1.22x slower, XLA converting
+  them around each elementwise op, and bf16 results rounded before a norm lost its spread).
+  Elsewhere (an accelerator, several devices,
   ``GOALNET_CONV=xla``, no oneDNN, a convolution oneDNN has no kernel for) it is
   ``lax.conv_general_dilated`` as in ``nn.Conv``. Leading batch axes beyond one are folded
   into it. A 1x1 ``Conv`` of a ``RepeatedConcat`` convolves its shared channels once per
@@ -84,7 +87,6 @@ class Conv(nn.Module):
   groups: int = 1
   dtype: Any = jnp.float32
   bias_value: float = 0.0
-  out_dtype: Any = None
 
   @nn.compact
   def __call__(self, x: jax.Array | RepeatedConcat) -> jax.Array:
@@ -100,18 +102,18 @@ class Conv(nn.Module):
     shared = self._convolve(x.shared, kernel[:, :, :split], bias)
     # The own channels (the goal map) are few: their products are elementwise, for XLA to fuse
     # with the sum and whatever reads it.
-    own = jnp.einsum('...c,co->...o', x.own.astype(self.dtype),
-                     kernel[0, 0, split:].astype(self.dtype))
+    wide = jnp.promote_types(self.dtype, jnp.float32)
+    own = jnp.einsum('...c,co->...o', x.own.astype(wide), kernel[0, 0, split:])
     return jnp.repeat(shared, x.repeats, axis=0) + own
 
   def _convolve(self, x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
     images = x.reshape(-1, *x.shape[-3:])
     spec = onednn_conv.Spec(strides=(self.strides,) * 2, padding=((self.padding,) * 2,) * 2,
                             dilation=(self.dilation,) * 2, groups=self.groups)
-    out_dtype = self.dtype if self.out_dtype is None else self.out_dtype
+    out_dtype = jnp.promote_types(self.dtype, jnp.float32)
     bf16 = jnp.dtype(self.dtype) == jnp.bfloat16
     if jnp.dtype(self.dtype) in (jnp.float32, jnp.bfloat16) and onednn_conv.supports(
-        images.shape, kernel.shape, spec, bf16, bf16_out=jnp.dtype(out_dtype) == jnp.bfloat16):
+        images.shape, kernel.shape, spec, bf16):
       y = onednn_conv.conv2d(images, kernel, bias, spec, compute_dtype=self.dtype,
                              out_dtype=out_dtype)
     else:
@@ -125,20 +127,11 @@ class Conv(nn.Module):
 
 def conv(features: int, kernel_size: int, *, strides: int = 1, dilation: int = 1,
          groups: int = 1, dtype: Any = jnp.float32, bias_value: float = 0.0,
-         out_dtype: Any = None, name: str | None = None) -> Conv:
+         name: str | None = None) -> Conv:
   """A biased convolution; stride-1 kernels are zero-padded to keep the size ("same")."""
   pad = dilation * (kernel_size - 1) // 2 if strides == 1 else 0
   return Conv(features, kernel_size, strides=strides, padding=pad, dilation=dilation,
-              groups=groups, dtype=dtype, bias_value=bias_value, out_dtype=out_dtype, name=name)
-
-
-def norm_input_dtype(norm: str, dtype: Any) -> Any:
-  """What a convolution of ``dtype`` writes for ``normalize(norm, ...)`` to read: at least
-  float32. A normalisation subtracts the channels' mean and divides by their spread; where the
-  mean dwarfs the spread, bf16 values rounded at the mean's scale leave little of it. (In the
-  bf16 1/16 model the gradients of encoder stage 2 were 21% off float32's with bf16 conv
-  results, within 9% with float32 ones, the same weights and batches.)"""
-  return dtype if norm == 'none' else jnp.promote_types(dtype, jnp.float32)
+              groups=groups, dtype=dtype, bias_value=bias_value, name=name)
 
 
 def dense(features: int, *, dtype: Any = jnp.float32, name: str | None = None) -> nn.Dense:
@@ -165,8 +158,10 @@ def normalize(kind: str, x: jax.Array, *, train: bool, dtype: Any = jnp.float32,
 
   Must be called inside a compact method: the layer becomes a submodule called ``name``.
   ``'batch'`` keeps running statistics in the ``batch_stats`` collection (mutable when training).
+  The result is at least float32, like a ``Conv``'s.
   """
   check_choice('norm', kind, NORMS)
+  dtype = jnp.promote_types(dtype, jnp.float32)
   if kind == 'none':
     return x
   if kind == 'layer':
@@ -238,7 +233,7 @@ class ConvNormAct(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array, *, train: bool = False) -> jax.Array:
     x = conv(self.features, self.kernel_size, strides=self.strides, dilation=self.dilation,
-             dtype=self.dtype, out_dtype=norm_input_dtype(self.norm, self.dtype), name='conv')(x)
+             dtype=self.dtype, name='conv')(x)
     x = normalize(self.norm, x, train=train, dtype=self.dtype)
     return activate(self.activation, x)
 

@@ -23,7 +23,7 @@ import numpy as np
 from goalnet_jax import heatmaps
 from goalnet_jax.layers import (ACTIVATIONS, DOWNSAMPLES, NORMS, ConvNormAct, RepeatedConcat,
                                 activate, as_array, check_choice, conv, dense, downsample,
-                                layer_norm, norm_input_dtype, normalize, resize_bilinear)
+                                layer_norm, normalize, resize_bilinear)
 
 SCENES = ('features', 'rgb', 'none')
 # config.model.dtype by name, and config.model.kind: GoalNet, or the authors' deterministic
@@ -112,8 +112,7 @@ class ASPP(nn.Module):
                 conv(self.features, 1, dtype=self.dtype, name='branch1')(x)]
     branches += [conv(self.features, 3, dilation=d, dtype=self.dtype, name=f'branch{d}')(x)
                  for d in ASPP_DILATIONS]
-    x = conv(self.features, 1, dtype=self.dtype, out_dtype=norm_input_dtype(self.norm, self.dtype),
-             name='project')(jnp.concatenate(branches, -1))
+    x = conv(self.features, 1, dtype=self.dtype, name='project')(jnp.concatenate(branches, -1))
     x = normalize(self.norm, x, train=train, dtype=self.dtype)
     return activate(self.activation, x)
 
@@ -127,12 +126,8 @@ class AttentionGate(nn.Module):
   def __call__(self, gate: jax.Array, skip: jax.Array | RepeatedConcat) -> jax.Array:
     g = conv(self.inter_channels, 1, dtype=self.dtype, name='w_g')(gate)
     s = conv(self.inter_channels, 1, dtype=self.dtype, name='w_x')(skip)
-    # The gate and the product in at least float32, rounded to dtype after: the gradient of
-    # psi sums skip x its cotangent over the channels, which cancel (in bf16 the full-
-    # resolution gate's weight gradients were 14-19% off float32's; float32 is 1 channel here).
-    wide = output_dtype(self.dtype)
-    psi = conv(1, 1, dtype=self.dtype, out_dtype=wide, name='psi')(nn.relu(g + s))
-    return (as_array(skip).astype(wide) * nn.sigmoid(psi)).astype(self.dtype)
+    psi = conv(1, 1, dtype=self.dtype, name='psi')(nn.relu(g + s))
+    return as_array(skip) * nn.sigmoid(psi)
 
 
 class DoubleConv(nn.Module):
@@ -181,9 +176,11 @@ class HeatmapDecoder(nn.Module):
         skip = AttentionGate(inter, dtype=self.dtype, name=f'gate{i}')(x, skip)
       x = DoubleConv(width, name=f'block{i}', **block)(
           jnp.concatenate([x, as_array(skip)], -1), train=train)
-    # The logits are computed in float32 whatever the model's dtype: near the -16 prior bias a
-    # bf16 logit moves in steps of 0.125, i.e. 13% in exp(logit), and the soft-argmax over the
-    # whole canvas and the BCE would see that grid. This 1x1 conv is ~1% of the step's FLOPs.
+    # The logits' conv runs in float32 whatever the model's dtype. Its result is float32 like
+    # every Conv's (near the -16 prior bias a bf16 logit would move in steps of 0.125, 13% in
+    # exp(logit)); its operands too: its weight gradients sum the logits' cotangents over the
+    # canvas, which cancel (bf16 operands: the goal decoder's were 10-14% off float32's). It is
+    # ~1% of the step's FLOPs.
     return conv(self.out_channels, 1, dtype=output_dtype(self.dtype),
                 bias_value=self.final_bias_init, name='predictor')(x)
 
@@ -199,8 +196,7 @@ class ConvNeXtBlock(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     channels = x.shape[-1]
-    y = conv(channels, 7, groups=channels, dtype=self.dtype,
-             out_dtype=norm_input_dtype('layer', self.dtype), name='dwconv')(x)
+    y = conv(channels, 7, groups=channels, dtype=self.dtype, name='dwconv')(x)
     y = layer_norm(dtype=self.dtype, name='norm')(y)
     y = dense(4 * channels, dtype=self.dtype, name='pwconv1')(y)
     y = nn.gelu(y, approximate=False)
@@ -222,8 +218,7 @@ class ConvNeXtTiny(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    x = conv(self.widths[0], 4, strides=4, dtype=self.dtype,
-             out_dtype=norm_input_dtype('layer', self.dtype), name='stem_conv')(x)
+    x = conv(self.widths[0], 4, strides=4, dtype=self.dtype, name='stem_conv')(x)
     x = layer_norm(dtype=self.dtype, name='stem_norm')(x)
     for s, (depth, width) in enumerate(zip(self.depths, self.widths)):
       if s > 0:
@@ -277,8 +272,8 @@ class GoalNetBase(nn.Module):
     downsample: encoder downsampling, one of ``DOWNSAMPLES``.
     final_bias_init: bias init of the decoders' final 1×1 convs (official 0.0).
     freeze_trunk: stop gradients at the trunk output (the trunk is frozen in training).
-    dtype: computation dtype (parameters stay float32; the decoders' final 1×1 convs, and so
-      the logits, run in at least float32).
+    dtype: the convolutions' operand dtype (parameters stay float32; convolution results,
+      norms, activations and so the logits are at least float32).
   """
   scene: str = 'features'
   attention: bool = True

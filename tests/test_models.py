@@ -325,25 +325,23 @@ def test_conv_of_a_repeated_concat_is_the_conv_of_the_concatenation():
 
 
 def test_bf16_conv_norm_act_keeps_the_channel_spread_under_a_large_mean():
-  # The conv writes float32 for its norm: a channel mean of 64 and a spread of ~0.2 would keep
-  # under 2 bits of the spread in bf16 (spacing 0.25-0.5 at 64).
+  # A bf16 model's conv writes float32 for its norm, which writes float32: a channel mean of 64
+  # and a spread of ~0.2 would keep under 2 bits of the spread in bf16 (spacing 0.25-0.5).
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.normal(size=(2, 8, 8, 16)), jnp.float32).astype(jnp.bfloat16)
   block = layers.ConvNormAct(16, norm='layer')
   variables = block.init(jax.random.key(0), x.astype(jnp.float32))
   variables['params']['conv']['bias'] = jnp.full((16,), 64.0)
   want = block.apply(variables, x.astype(jnp.float32))
-  got = block.clone(dtype=jnp.bfloat16).apply(variables, x).astype(jnp.float32)
+  got = block.clone(dtype=jnp.bfloat16).apply(variables, x)
   assert got.dtype == jnp.float32 and float(jnp.std(want)) > 0.3
   np.testing.assert_allclose(got, want, atol=0.05)
-  assert layers.norm_input_dtype('layer', jnp.bfloat16) == jnp.float32
-  assert layers.norm_input_dtype('none', jnp.bfloat16) == jnp.bfloat16
 
 
 def test_bf16_attention_gate_gradients_survive_cancelling_channels():
   # psi's gradient sums skip x the output's cotangent over the channels; here they cancel to 1%
-  # of each term. Summed in float32 the bf16 gate's bias gradients stay within 1% of float32's
-  # (products rounded to bf16 first: 16% and 9% off).
+  # of each term. In float32 (a bf16 model's gate runs only its convolutions' operands in bf16)
+  # the bias gradients stay within 1% of float32's (all in bf16: 16% and 9% off).
   rng = np.random.default_rng(0)
   bf16_values = lambda a: jnp.asarray(a, jnp.float32).astype(jnp.bfloat16).astype(jnp.float32)
   gate = bf16_values(rng.normal(size=(2, 8, 8, 16)))

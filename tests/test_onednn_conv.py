@@ -402,7 +402,7 @@ def test_unsupported_dtype_stays_on_xla():
   layer = layers.conv(3, 3, dtype=jnp.float16)
   variables = layer.init(jax.random.key(0), x)
   assert 'GoalnetOnednnConv' not in jax.jit(layer.apply).lower(variables, x).as_text()
-  assert layer.apply(variables, x).dtype == jnp.float16
+  assert layer.apply(variables, x).dtype == jnp.float32  # float16 operands, a float32 result
 
 
 def test_conv2d_rejects_mismatched_operands():
