@@ -77,7 +77,8 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from goalnet_jax import config_checks, data_source, inference, readouts, scoring, windows
+from goalnet_jax import (config_checks, data_source, host_memory, inference, readouts, scoring,
+                         windows)
 from goalnet_jax.scoring import EvaluationError
 from goalnet_jax.windows import Batch, split_windows
 
@@ -124,7 +125,7 @@ def write_results(prefix: str | pathlib.Path, name: str, result: dict[str, Any],
       prefix.name + '.md')
   if environment is None:
     environment = {'jax': jax.__version__, 'device': jax.devices()[0].device_kind,
-                   'xla_flags': os.environ.get('XLA_FLAGS', '')}
+                   'xla_flags': os.environ.get('XLA_FLAGS', ''), 'host_memory': host_memory.state()}
   json_path.write_text(json.dumps({'method': name, 'metrics': result, 'settings': settings,
                                    'environment': environment}, indent=2) + '\n')
   md_path.write_text(markdown_table(name, result))

@@ -31,11 +31,15 @@ computation call ``apply(canvas)``: training (from its config), loading a model 
 convolution flag in the ``XLA_FLAGS`` the process started with is the user's choice and is never
 changed. On GPU and TPU these flags do nothing.
 
-Once a backend has started, ``apply`` leaves ``XLA_FLAGS`` alone: the backend has read it, and a
-changed value would only change the key of JAX's persistent compilation cache (so that the
-programs compiled before it are compiled again) and the flags of the processes started later.
+``apply`` also makes glibc keep the memory that XLA:CPU frees for its next call
+(``host_memory``), at the same moment: before the backend's threads allocate.
 
-This module imports nothing but ``os`` and ``sys``: it must not start a backend.
+Once a backend has started, ``apply`` leaves the allocator alone, and ``XLA_FLAGS`` too: the
+backend has read it, and a changed value would only change the key of JAX's persistent
+compilation cache (so that the programs compiled before it are compiled again) and the flags
+of the processes started later.
+
+This module imports nothing that starts a backend.
 """
 
 from __future__ import annotations
@@ -43,6 +47,8 @@ from __future__ import annotations
 import os
 import sys
 from typing import Sequence
+
+from goalnet_jax import host_memory
 
 CONVOLUTION_FLAG = '--xla_cpu_experimental_ynn_fusion_type'
 EIGEN_CONVOLUTIONS = f'{CONVOLUTION_FLAG}=-individual_convolution'
@@ -94,7 +100,9 @@ def backend_started() -> bool:
 
 def apply(canvas: Sequence[int] | None = None, training: bool = False) -> None:
   """Sets the convolution library for ``canvas`` (and, ``training``, no YNNPACK reductions) in
-  ``os.environ['XLA_FLAGS']`` if no backend has started yet (the user's own choice stands)."""
+  ``os.environ['XLA_FLAGS']``, and ``host_memory.apply()``, if no backend has started yet (the
+  user's own choice stands)."""
   if not backend_started():
     os.environ['XLA_FLAGS'] = with_default(os.environ.get('XLA_FLAGS', ''),
                                            convolution_flag(canvas, training), USER_XLA_FLAGS)
+    host_memory.apply()

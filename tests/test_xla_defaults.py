@@ -10,12 +10,19 @@ import textwrap
 
 import pytest
 
-from goalnet_jax import xla_defaults
+from goalnet_jax import host_memory, xla_defaults
 from tests import helpers
 from tests.conftest import REPO_ROOT
 
 EIGEN = xla_defaults.EIGEN_CONVOLUTIONS
 YNNPACK = xla_defaults.YNNPACK_CONVOLUTIONS
+
+
+@pytest.fixture(autouse=True)
+def _test_process_allocator_unchanged(monkeypatch):
+  # apply() with the backend 'not started' would set mallopt in this test process too
+  # (tests/test_host_memory.py tests that in processes of its own).
+  monkeypatch.setattr(host_memory, 'apply', lambda: host_memory.state())
 
 
 @pytest.mark.parametrize('canvas, expected', [
