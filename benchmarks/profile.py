@@ -29,6 +29,7 @@ import gzip
 import json
 import pathlib
 import re
+import resource
 import sys
 import time
 from typing import Any
@@ -36,7 +37,7 @@ from typing import Any
 import jax
 
 from benchmarks import cases, report, timing
-from goalnet_jax import checkpoints, inference, parallel, steps, train_state
+from goalnet_jax import checkpoints, host_memory, inference, parallel, steps, train_state
 
 _INSTRUCTION = re.compile(r'\s*(?:ROOT )?%([\w.\-]+) = ')
 _COMPUTATION = re.compile(r'^%?([\w.\-]+) \(.*\{$')
@@ -212,7 +213,8 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
   per_call = f" (mean of {meta['calls']} calls)" if meta.get('calls', 1) > 1 else ''
   return (f"# Profile: {meta['command']}\n\n"
           f"Wall time of the traced call{per_call} {wall:.3f} s; op time summed over threads "
-          f"{summary['op_seconds']:.3f} s.\n\n"
+          f"{summary['op_seconds']:.3f} s; {meta['minor_faults_per_call']:,.0f} page faults per "
+          f"call (host memory: {meta['host_memory']}).\n\n"
           '## Timeline: the wall time, split\n\n'
           + report.table(['while', 's', 'of wall'], rows) + '\n'
           f"oneDNN calls also spent {line['native_queued']:.3f} s queued behind one another "
@@ -260,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
   if carry:
     call_args[0] = result[0]
   jax.profiler.start_trace(str(out / 'trace'), create_perfetto_trace=True)
+  faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
   start = time.perf_counter()
   for _ in range(args.calls):
     result = compiled(*call_args)
@@ -267,10 +270,12 @@ def main(argv: list[str] | None = None) -> int:
     if carry:
       call_args[0] = result[0]
   wall = (time.perf_counter() - start) / args.calls
+  faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / args.calls
   jax.profiler.stop_trace()
   summary = summarize_trace(out / 'trace', hlo_text, args.top, args.calls)
   meta = {'command': 'python -m benchmarks.profile ' + ' '.join(argv), 'wall_s': wall,
-          'calls': args.calls, 'flops': timing.cost(compiled)[0]}
+          'calls': args.calls, 'flops': timing.cost(compiled)[0],
+          'minor_faults_per_call': faults, 'host_memory': host_memory.state()}
   report.write_results(out, {'meta': meta, **summary}, markdown(summary, meta), name='profile')
   print(markdown(summary, meta))
   return 0

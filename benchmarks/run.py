@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks import cases, report, timing
-from goalnet_jax import geometry, xla_defaults
+from goalnet_jax import geometry, host_memory, xla_defaults
 
 DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / 'results'
 SECTIONS = ('flops', 'train', 'inference', 'ops')
@@ -78,7 +78,7 @@ def metadata(argv: list[str], dtype: str, quick: bool) -> dict[str, Any]:
       'platform': device.platform, 'device_kind': device.device_kind,
       'device_count': jax.device_count(), 'cpu_count': os.cpu_count(),
       'processor': platform.processor() or platform.machine(),
-      'xla_flags': os.environ.get('XLA_FLAGS', ''),
+      'xla_flags': os.environ.get('XLA_FLAGS', ''), 'host_memory': host_memory.state(),
       'load_average': list(os.getloadavg()) if hasattr(os, 'getloadavg') else None,
   }
 
@@ -189,13 +189,14 @@ def select_cpu_convs(library: str | None, scales: tuple[str, ...] = (),
   """Sets XLA:CPU's convolution library in XLA_FLAGS if no backend started yet: ``library`` if
   given, else the package default for the largest canvas of ``scales``; with ``training``, the
   fusions ``goalnet_jax.train`` runs with (for the whole process: what else it times, it times
-  with those)."""
+  with those); and the host memory setting of every entry point (``host_memory``)."""
   if library is None:
     canvases = [geometry.padded_size(*geometry.JAAD_IMAGE_SIZE, cases.SCALES[s]) for s in scales]
     xla_defaults.apply(max(canvases, key=lambda c: c[0] * c[1]) if canvases else None, training)
   elif not xla_defaults.backend_started():
     flag = xla_defaults.for_training(CPU_CONVS_FLAGS[library], training)
     os.environ['XLA_FLAGS'] = xla_defaults.with_default(os.environ.get('XLA_FLAGS', ''), flag)
+    host_memory.apply()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -36,6 +36,8 @@ class Measurement:
       does not report it (CPU).
     process_peak_rss_bytes: the process's peak resident memory so far (host; monotonic over the
       whole run).
+    page_faults: the process's minor page faults during each timed call (host memory the
+      kernel had to map, and zero, for it; ``goalnet_jax.host_memory``).
   """
   compile_s: float
   times_s: list[float]
@@ -45,6 +47,7 @@ class Measurement:
   memory_bytes: int
   device_peak_bytes: int | None
   process_peak_rss_bytes: int
+  page_faults: list[int]
 
   @property
   def median_s(self) -> float:
@@ -68,6 +71,7 @@ class Measurement:
         'memory_bytes': self.memory_bytes,
         'device_peak_bytes': self.device_peak_bytes,
         'process_peak_rss_bytes': self.process_peak_rss_bytes,
+        'page_faults': statistics.median(self.page_faults),
     }
 
 
@@ -137,20 +141,26 @@ def measure(fn: Callable[..., Any], args: tuple[Any, ...], *, iters: int, warmup
   compile_s = time.perf_counter() - start
   flops, accessed = cost(compiled)
   args = list(args)
-  times, cpu_times = [], []
+  times, cpu_times, faults = [], [], []
   for i in range(warmup + iters):
-    start, cpu_start = time.perf_counter(), time.process_time()
+    start, cpu_start, faults_start = time.perf_counter(), time.process_time(), minor_faults()
     out = compiled(*args)
     jax.block_until_ready(out)
     if i >= warmup:
       times.append(time.perf_counter() - start)
       cpu_times.append(time.process_time() - cpu_start)
+      faults.append(minor_faults() - faults_start)
     if carry:
       args[0] = out[0]
   return Measurement(compile_s=compile_s, times_s=times, cpu_times_s=cpu_times, flops=flops,
                      bytes_accessed=accessed, memory_bytes=memory_bytes(compiled),
                      device_peak_bytes=device_peak_bytes(),
-                     process_peak_rss_bytes=process_peak_rss_bytes())
+                     process_peak_rss_bytes=process_peak_rss_bytes(), page_faults=faults)
+
+
+def minor_faults() -> int:
+  """The process's minor page faults so far."""
+  return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
 def matmul_peak(n: int = 2048, *, dtype: Any = jnp.float32, iters: int = 5) -> dict[str, Any]:

@@ -37,8 +37,10 @@ def test_a_traced_train_step_adds_up_to_its_wall_time(tmp_path):
   assert sum(line[k] for k in parts) == pytest.approx(data['span_s'], abs=1e-6)
   assert 0 < data['span_s'] <= wall
   assert data['meta']['calls'] == 2 and data['categories'] and data['ops']
+  assert data['meta']['minor_faults_per_call'] >= 0
   text = (tmp_path / 'profile.md').read_text()
   assert '## Timeline: the wall time, split' in text and '(mean of 2 calls)' in text
+  assert f"page faults per call (host memory: {data['meta']['host_memory']})" in text
 
 
 def test_bad_calls_is_a_one_line_error(tmp_path, capsys):

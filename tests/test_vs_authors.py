@@ -288,7 +288,7 @@ def test_our_worker_trains_the_module_it_is_given(monkeypatch):
   def fake_train_case(module, scale_name, batch, *, dtype, iters):
     trained.append((module, scale_name, batch, dtype, iters))
     return {'times_s': [1.0], 'median_s': 1.0, 'cpu_s': 1.0, 'compile_s': 1.0,
-            'samples_per_s': batch / 1.0, 'gflops': 1.0}
+            'samples_per_s': batch / 1.0, 'gflops': 1.0, 'page_faults': 0}
 
   selected = []
   monkeypatch.setattr(run, 'select_cpu_convs',

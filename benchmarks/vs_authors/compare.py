@@ -117,6 +117,12 @@ def _cpu_line(meta: dict[str, Any]) -> str:
           + '; '.join(versions) + ('.' if versions else '') + '\n\n')
 
 
+def _page_faults(entry: dict[str, Any]) -> str:
+  """A case's median minor page faults per timed call ('-' in results from before they were
+  counted)."""
+  return f'{entry["page_faults"]:,.0f}' if 'page_faults' in entry else '-'
+
+
 def markdown(result: dict[str, Any]) -> str:
   # Imported here: report imports JAX, which their worker (this package under torch alone)
   # does not have.
@@ -145,9 +151,11 @@ def markdown(result: dict[str, Any]) -> str:
                            'per-round range', 'CPU-time ratio', 'variants'], rows), '\n']
   for case, s in result['summary'].items():
     rows = [[label(name), v['median'], f'{v["min"]:.4g}-{v["max"]:.4g}',
-             _convolutions(name, last[name])] for name, v in s['variants'].items()]
+             _convolutions(name, last[name]), _page_faults(last[name][case])]
+            for name, v in s['variants'].items()]
     text += [f'{names[case]}, every variant:\n\n',
-             report.table(['variant', s['unit'], 'per-round range', 'convolutions'], rows), '\n']
+             report.table(['variant', s['unit'], 'per-round range', 'convolutions',
+                           'page faults / call (last round)'], rows), '\n']
   ours = next((last[n] for n in variant_names([last]) if n.startswith('ours')), None)
   theirs_names = [n for n in variant_names([last]) if n.startswith('theirs')]
   theirs = last[theirs_names[0]] if theirs_names else None
@@ -156,7 +164,8 @@ def markdown(result: dict[str, Any]) -> str:
     per_case = [f'{case} `{ours[case]["xla_flags"]}`' for case in ('train', 'ttst')
                 if 'xla_flags' in ours.get(case, {})]
     sides.append(f'ours: jax {ours["jax"]}, XLA_FLAGS '
-                 + ('; '.join(per_case) if per_case else f'`{ours["xla_flags"]}`'))
+                 + ('; '.join(per_case) if per_case else f'`{ours["xla_flags"]}`')
+                 + (f', host memory {ours["host_memory"]}' if 'host_memory' in ours else ''))
   if theirs:
     sides.append(f'theirs: torch {theirs["torch"]}'
                  + (f' (oneDNN {theirs["onednn_version"]}, CPU capability '

@@ -17,7 +17,7 @@ def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
   import flax
   import jax
   from benchmarks import cases
-  from goalnet_jax import onednn_conv
+  from goalnet_jax import host_memory, onednn_conv
   dtype = spec.get('dtype', 'float32')
   # Where the model's convolutions go (before per-shape checks): bf16 ones stay on XLA where
   # oneDNN has no bf16 kernels on this CPU.
@@ -25,20 +25,21 @@ def ours_worker(spec: dict[str, Any]) -> dict[str, Any]:
   out: dict[str, Any] = {
       'jax': jax.__version__, 'flax': flax.__version__, 'python': platform.python_version(),
       'device_kind': jax.devices()[0].device_kind, 'xla_flags': os.environ.get('XLA_FLAGS', ''),
-      'dtype': dtype, 'convs': onednn_conv.requested_route(), 'onednn': onednn,
+      'host_memory': host_memory.state(), 'dtype': dtype,
+      'convs': onednn_conv.requested_route(), 'onednn': onednn,
       'onednn_version': onednn_conv.version() if onednn_conv.active() else None}
   if 'train' in spec['cases']:
     entry = cases.train_case(spec.get('module', 'trajectory'), spec['scale_name'],
                              spec['batch'], dtype=dtype, iters=spec['steps'])
     out['train'] = {key: entry[key] for key in ('times_s', 'median_s', 'cpu_s', 'compile_s',
-                                                'samples_per_s', 'gflops')}
+                                                'samples_per_s', 'gflops', 'page_faults')}
     out['train']['xla_flags'] = out['xla_flags']
   if 'ttst' in spec['cases']:
     entry = cases.inference_case('trajectory', spec['scale_name'], spec['infer_batch'],
                                  dtype=dtype, iters=spec['infer_iters'], ttst=True,
                                  num_samples=spec['num_samples'])
     out['ttst'] = {key: entry[key] for key in ('times_s', 'median_s', 'cpu_s', 'compile_s',
-                                               's_per_trajectory')}
+                                               's_per_trajectory', 'page_faults')}
     out['ttst']['cpu_s_per_trajectory'] = entry['cpu_s'] / spec['infer_batch']
     out['ttst']['rel_threshold'] = entry['rel_threshold']
     out['ttst']['xla_flags'] = out['xla_flags']

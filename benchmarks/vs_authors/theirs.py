@@ -8,6 +8,7 @@ import importlib
 import os
 import re
 import platform
+import resource
 import statistics
 import sys
 import time
@@ -118,18 +119,21 @@ def _autocast(authors: types.SimpleNamespace, spec: dict[str, Any]) -> Any:
   return authors.torch.autocast('cpu', dtype=authors.torch.bfloat16)
 
 
-def _timed(fn: Callable[[], Any], warmup: int, iters: int) -> tuple[list[float], list[float],
-                                                                     list[Any]]:
-  """Wall and process CPU seconds of ``iters`` calls after ``warmup`` untimed ones."""
-  times, cpu_times, outs = [], [], []
+def _timed(fn: Callable[[], Any], warmup: int, iters: int
+           ) -> tuple[list[float], list[float], list[Any], list[int]]:
+  """Wall and process CPU seconds, outputs and minor page faults of ``iters`` calls after
+  ``warmup`` untimed ones."""
+  times, cpu_times, outs, faults = [], [], [], []
   for i in range(warmup + iters):
     start, cpu_start = time.perf_counter(), time.process_time()
+    faults_start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     out = fn()
     if i >= warmup:
       times.append(time.perf_counter() - start)
       cpu_times.append(time.process_time() - cpu_start)
       outs.append(out)
-  return times, cpu_times, outs
+      faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults_start)
+  return times, cpu_times, outs, faults
 
 
 def _trajectory_loss(authors: types.SimpleNamespace, net: Any, criterion: Any, features: Any,
@@ -185,9 +189,10 @@ def authors_train(authors: types.SimpleNamespace, spec: dict[str, Any], centers:
     optimizer.step()
     return loss.item(), heatmaps_s
 
-  times, cpu_times, outs = _timed(step, 1, spec['steps'])
+  times, cpu_times, outs, faults = _timed(step, 1, spec['steps'])
   median = statistics.median(times)
   return {'times_s': times, 'median_s': median, 'cpu_s': statistics.median(cpu_times),
+          'page_faults': statistics.median(faults),
           'samples_per_s': trajectory.shape[0] / median,
           'heatmaps_s': statistics.median(o[1] for o in outs),
           'loss_finite': all(np.isfinite(o[0]) for o in outs),
@@ -254,13 +259,13 @@ def authors_ttst(authors: types.SimpleNamespace, spec: dict[str, Any], centers: 
       return torch.stack(future_samples)
 
   try:
-    times, cpu_times, outs = _timed(predict, 1, spec['infer_iters'])
+    times, cpu_times, outs, faults = _timed(predict, 1, spec['infer_iters'])
   finally:
     authors.kmeans.pairwise_distance = original_distance
   batch = observed.shape[0]
   timed_iterations = iterations[batch:]  # the untimed call's k-means runs first
   return {'times_s': times, 'median_s': statistics.median(times),
-          'cpu_s': statistics.median(cpu_times),
+          'cpu_s': statistics.median(cpu_times), 'page_faults': statistics.median(faults),
           's_per_trajectory': statistics.median(times) / batch,
           'cpu_s_per_trajectory': statistics.median(cpu_times) / batch,
           'kmeans_s_per_trajectory': statistics.median(kmeans_s[1:]) / batch,
