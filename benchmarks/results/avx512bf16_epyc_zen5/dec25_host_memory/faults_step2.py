@@ -38,5 +38,7 @@ call(); call()
 ts, fs = [], []
 for _ in range(calls):
   f0 = flt()[0]; t = time.perf_counter(); call(); ts.append(time.perf_counter() - t); fs.append(flt()[0] - f0)
+  rss = [l for l in open('/proc/self/status') if l.startswith(('VmRSS', 'VmHWM'))]
+  print(f'  call {len(ts)}: {ts[-1]:.3f} s, {fs[-1]} faults, ' + ' '.join(r.split()[0] + r.split()[1] for r in rss), flush=True)
 print(f'{mode} {case} {scale_name}: median {statistics.median(ts):.3f} s (min {min(ts):.3f}), '
       f'minor faults/call {statistics.median(fs):.0f} ({statistics.median(fs) * 4096 / 2**20:.0f} MiB of 4K pages)', flush=True)
