@@ -29,8 +29,10 @@ Keys:
     authors' deterministic GoalNet-Det of SPEC §4b: one decoder, one future, its own loss; its
     encoder is the max-pool one, model.downsample 'max'). A GoalNet-Det run validates its one
     future and scores no best of K (train.score_every 0).
-  model.*: the fields of the model (``models.GoalNetBase``); model.dtype is 'float32' or
-    'bfloat16'.
+  model.*: the fields of the model (``models.GoalNetBase``); model.dtype is 'float32',
+    'bfloat16' (bf16 operands into the convolutions, float32 elsewhere) or 'auto' (bfloat16
+    where oneDNN runs it on the CPU's bf16 units, else float32: ``goalnet_jax.precision``; a
+    training run records the dtype it resolved to in its config.json).
   init.trunk_weights: ConvNeXt-T weights for scene='features' (converted torchvision file).
   init.checkpoint: a trained run (workdir, its best/ or checkpoints/, or a step folder) whose
     model variables start a new run instead of the seeded initialisation, e.g. at another
@@ -79,7 +81,7 @@ from __future__ import annotations
 import ml_collections
 
 from data_prep import builders, synthetic
-from goalnet_jax import geometry, heatmaps, layers, models
+from goalnet_jax import geometry, heatmaps, layers, models, precision
 from goalnet_jax import config_rules as rule
 
 STAGES = ('all', 'goalnet', 'bbox')
@@ -184,6 +186,7 @@ def with_det_model(config: ml_collections.ConfigDict) -> ml_collections.ConfigDi
   config.unlock()
   config.model.kind = 'det'
   config.model.downsample = 'max'
+  config.model.dtype = 'float32'  # bf16 parity is measured for GoalNet only
   config.train.score_every = 0
   config.train.best_metric = 'cmse'
   config.lock()
@@ -218,7 +221,7 @@ RULES = {
     'model.activation': rule.OneOf(layers.ACTIVATIONS),
     'model.downsample': rule.OneOf(layers.DOWNSAMPLES),
     'model.final_bias_init': rule.real(),  # a logit: any sign
-    'model.dtype': rule.OneOf(tuple(models.DTYPES)),
+    'model.dtype': rule.OneOf(precision.CHOICES),
     'model.kind': rule.OneOf(models.KINDS),
     'init.trunk_weights': rule.TEXT,  # '': none
     'init.checkpoint': rule.TEXT,  # '': the seeded initialisation

@@ -30,6 +30,10 @@ def get_config() -> ml_collections.ConfigDict:
   config.heatmap.target_mode = 'subpixel'
   config.model.scene = 'none'
   config.model.final_bias_init = -16.0
+  # bf16 convolutions where the CPU has bf16 units (1.39x the float32 step on Zen 5, at float32's
+  # accuracy: docs/performance.md, "bf16 parity"); float32 elsewhere. The shipped models were
+  # trained in float32 (--config.model.dtype=float32 reproduces them).
+  config.model.dtype = 'auto'
   config.train.batch_size = 8
   config.train.grad_accum_steps = 1
   config.train.learning_rate = 1e-3

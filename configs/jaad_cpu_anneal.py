@@ -45,6 +45,7 @@ from configs import jaad_cpu
 def get_config() -> ml_collections.ConfigDict:
   config = jaad_cpu.get_config()
   config.init.checkpoint = 'checkpoints/jaad_trajectory_only_56k'
+  config.model.dtype = 'float32'  # the shipped model's stages all ran in float32
   config.train.learning_rate = 2e-4
   config.train.warmup_steps = 100
   config.train.lr_schedule = 'cosine'

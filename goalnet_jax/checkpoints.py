@@ -57,11 +57,12 @@ def model_kind(config: ml_collections.ConfigDict) -> str:
 
 
 def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
-  """The model's field values from ``config.model``: all but ``kind``, dtype given by name."""
-  from goalnet_jax import models
+  """The model's field values from ``config.model``: all but ``kind``, dtype given by name
+  (``'auto'`` resolved by ``precision.resolve``)."""
+  from goalnet_jax import models, precision
   kwargs = dict(config.model)
   kwargs.pop('kind', None)
-  kwargs['dtype'] = models.DTYPES[kwargs.get('dtype', 'float32')]
+  kwargs['dtype'] = models.DTYPES[precision.resolve(kwargs.get('dtype', 'float32'))]
   return kwargs
 
 

@@ -309,6 +309,24 @@ def dtype_supported(bf16: bool) -> bool:
   return ok
 
 
+# dnnl_cpu_isa_avx512_core_bf16 (oneapi/dnnl/dnnl_types.h). oneDNN's ISA values are bit sets
+# that contain the ISAs below them, so every ISA with bf16 instructions (AMX included) has all
+# of these bits.
+_ISA_AVX512_CORE_BF16 = 0xe7
+
+
+@functools.cache
+def native_bf16() -> bool:
+  """Whether oneDNN runs bf16 on the CPU's own bf16 instructions (AVX512-BF16, which AMX CPUs
+  also have): its effective ISA, which ``$ONEDNN_MAX_CPU_ISA`` can lower. False where the
+  binding does not load, and on AVX-512 CPUs without them, where oneDNN emulates bf16."""
+  loaded = _load()
+  if isinstance(loaded, Unavailable):
+    return False
+  # The binding links libdnnl, so the handle finds oneDNN's own C API too.
+  return loaded.dnnl_get_effective_cpu_isa() & _ISA_AVX512_CORE_BF16 == _ISA_AVX512_CORE_BF16
+
+
 _unsupported_shapes: set[tuple[int, ...]] = set()
 
 

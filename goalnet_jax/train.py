@@ -41,6 +41,7 @@ from goalnet_jax import config_checks
 from goalnet_jax import data_source
 from goalnet_jax import input_pipeline
 from goalnet_jax import parallel
+from goalnet_jax import precision
 from goalnet_jax import steps
 from goalnet_jax import train_bbox
 from goalnet_jax import train_state
@@ -321,6 +322,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   """
   workdir = pathlib.Path(workdir)
   check_best_metric(config, workdir / checkpoints.BEST_DIR)
+  precision.resolve_for_run(config, workdir)
   if jax.process_index() == 0:
     checkpoints.save_config(config, workdir)
   ensure_dataset(config)

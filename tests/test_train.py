@@ -25,6 +25,7 @@ from goalnet_jax import config_checks
 from goalnet_jax import heatmaps
 from goalnet_jax import models
 from goalnet_jax import parallel
+from goalnet_jax import precision
 from goalnet_jax import steps
 from goalnet_jax import train
 from goalnet_jax import train_state
@@ -422,12 +423,31 @@ def test_det_configs_are_their_goalnet_recipes_with_the_det_model():
 
   det_model = {'model.kind': ('goalnet', 'det'), 'model.downsample': ('conv', 'max')}
   no_score = {'train.score_every': (1000, 0), 'train.best_metric': ('score_cmse', 'cmse')}
+  float32 = {'model.dtype': ('auto', 'float32')}  # bf16 parity is measured for GoalNet only
   for goalnet, det, changed in ((jaad, jaad_det, det_model), (pie, pie_det, det_model),
-                                (jaad_cpu, jaad_det_cpu, det_model | no_score)):
+                                (jaad_cpu, jaad_det_cpu, det_model | no_score | float32)):
     before, after = flat(goalnet.get_config()), flat(det.get_config())
     assert {k: (before[k], after[k]) for k in before if before[k] != after[k]} == changed
     model = checkpoints.model_from_config(det.get_config())
     assert isinstance(model, models.GoalNetDet) and model.downsample == 'max'
+
+
+def test_training_records_the_dtype_auto_resolved_to(data_dir, tmp_path, capsys):
+  config = small_config(data_dir)
+  config.model.dtype = precision.AUTO
+  config.train.num_train_steps = 1
+  expected = precision.resolve(precision.AUTO)
+  train.train_and_evaluate(config, tmp_path / 'run')
+  recorded = json.loads((tmp_path / 'run' / checkpoints.CONFIG_FILE).read_text())
+  assert recorded['model']['dtype'] == expected != precision.AUTO
+  assert f'model.dtype auto: {expected} (for this machine)' in capsys.readouterr().err
+  # The bbox stage, run later in the same workdir, keeps the record.
+  config.model.dtype = precision.AUTO
+  config.stage, config.data.train_split, config.bbox.num_epochs = 'bbox', 'train', 1
+  train.run(config, tmp_path / 'run')
+  recorded = json.loads((tmp_path / 'run' / checkpoints.CONFIG_FILE).read_text())
+  assert recorded['model']['dtype'] == expected
+  assert f'model.dtype auto: {expected} (as this workdir recorded)' in capsys.readouterr().err
 
 
 def test_non_finite_loss_stops_and_keeps_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
