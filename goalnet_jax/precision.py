@@ -10,15 +10,12 @@ accelerator, a CPU without bf16 units, where oneDNN would emulate them) it is fl
 dtype whose speed there is measured.
 
 A training run resolves ``auto`` once, before it writes ``config.json``, so the workdir records
-the dtype it ran in and a resumed run keeps it (``resolve_for_run``).
+the dtype it ran in and a resumed run keeps it (``for_run``, applied by
+``training_common.resolve_dtype``).
 """
 
 from __future__ import annotations
 
-import pathlib
-import sys
-
-import jax
 import ml_collections
 
 from goalnet_jax import models, onednn_conv
@@ -48,18 +45,3 @@ def for_run(config: ml_collections.ConfigDict,
     return recorded.model.dtype
   return resolve(name)
 
-
-def resolve_for_run(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> None:
-  """Sets ``config.model.dtype`` to what a training run in ``workdir`` computes in (``for_run``
-  with the workdir's recorded config), before the run writes its ``config.json``; says what
-  ``'auto'`` became."""
-  from goalnet_jax import checkpoints  # it builds models through ``resolve``
-  workdir = pathlib.Path(workdir)
-  recorded = (checkpoints.load_config(workdir)
-              if (workdir / checkpoints.CONFIG_FILE).exists() else None)
-  requested = config.model.dtype
-  config.model.dtype = for_run(config, recorded)
-  if requested == AUTO and jax.process_index() == 0:
-    why = 'for this machine' if recorded is None or recorded.model.dtype == AUTO else (
-        'as this workdir recorded')
-    print(f'model.dtype auto: {config.model.dtype} ({why})', file=sys.stderr)

@@ -41,14 +41,13 @@ from goalnet_jax import config_checks
 from goalnet_jax import data_source
 from goalnet_jax import input_pipeline
 from goalnet_jax import parallel
-from goalnet_jax import precision
 from goalnet_jax import steps
 from goalnet_jax import train_bbox
 from goalnet_jax import train_state
 from goalnet_jax import validation
 from goalnet_jax import xla_defaults
 # Shared with train_bbox; imported by name so that train.TrainingError etc. keep working.
-from goalnet_jax.training_common import MetricsWriter, TrainingError, ensure_dataset
+from goalnet_jax.training_common import MetricsWriter, TrainingError, ensure_dataset, resolve_dtype
 
 # The metrics of the weights' moving average (train.best_metric may rank by them).
 EMA_PREFIX = 'ema_'
@@ -322,7 +321,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   """
   workdir = pathlib.Path(workdir)
   check_best_metric(config, workdir / checkpoints.BEST_DIR)
-  precision.resolve_for_run(config, workdir)
+  resolve_dtype(config, workdir)
   if jax.process_index() == 0:
     checkpoints.save_config(config, workdir)
   ensure_dataset(config)

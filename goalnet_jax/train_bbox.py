@@ -30,7 +30,6 @@ from goalnet_jax import checkpoints
 from goalnet_jax import losses
 from goalnet_jax import metrics as metrics_lib
 from goalnet_jax import models
-from goalnet_jax import precision
 from goalnet_jax import training_common
 
 NUM_OBSERVED = 15
@@ -142,7 +141,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
   """Trains the bbox module per ``config.bbox``; returns the best validation metrics."""
   workdir = pathlib.Path(workdir)
   select_by = config.bbox.select_by
-  precision.resolve_for_run(config, workdir)  # config.json records what the GoalNet stage ran in
+  # config.json keeps recording the dtype the GoalNet stage ran in.
+  training_common.resolve_dtype(config, workdir)
   if jax.process_index() == 0:
     checkpoints.save_config(config, workdir)
   training_common.ensure_dataset(config)

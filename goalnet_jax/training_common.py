@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import pathlib
+import sys
 from typing import Any
 
 import jax
 import ml_collections
 
 from goalnet_jax import checkpoints
+from goalnet_jax import precision
 
 
 class TrainingError(Exception):
@@ -33,6 +35,21 @@ def ensure_dataset(config: ml_collections.ConfigDict) -> None:
   if jax.process_count() > 1:
     from jax.experimental import multihost_utils
     multihost_utils.sync_global_devices('dataset built')
+
+
+def resolve_dtype(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> None:
+  """Sets ``config.model.dtype`` to what a training run in ``workdir`` computes in
+  (``precision.for_run`` with the workdir's recorded config), before the run writes its
+  ``config.json``; says what ``'auto'`` became."""
+  workdir = pathlib.Path(workdir)
+  recorded = (checkpoints.load_config(workdir)
+              if (workdir / checkpoints.CONFIG_FILE).exists() else None)
+  requested = config.model.dtype
+  config.model.dtype = precision.for_run(config, recorded)
+  if requested == precision.AUTO and jax.process_index() == 0:
+    why = 'for this machine' if recorded is None or recorded.model.dtype == precision.AUTO else (
+        'as this workdir recorded')
+    print(f'model.dtype auto: {config.model.dtype} ({why})', file=sys.stderr)
 
 
 class MetricsWriter:

@@ -13,7 +13,7 @@ import jax
 from benchmarks import cases
 from benchmarks.device_run.plan import RECIPE, DeviceRunError, Plan
 from benchmarks.device_run.results import Run
-from goalnet_jax import config_checks
+from goalnet_jax import config_checks, precision
 
 def training_config(plan: Plan, data_dir: pathlib.Path, eval_every: int):
   """The best recipe (``configs/jaad_cpu.py``) at the plan's scale and validation sizes, with
@@ -41,6 +41,8 @@ def check_resumable(workdir: pathlib.Path, config) -> None:
     trained = checkpoints.load_config(workdir)
   except checkpoints.CheckpointError as e:
     raise DeviceRunError(f'--resume: {e}') from None
+  config = config.copy_and_resolve_references()
+  config.model.dtype = precision.for_run(config, trained)  # 'auto': what the workdir ran in
   for key in ('model', 'data.scale'):
     ours, theirs = config, trained
     for part in key.split('.'):
